@@ -56,8 +56,11 @@ def rise_law(
 
 
 def deliver_pw(pw0_us: float, u: T, pw_upper_us: float) -> T:
-    """Saturate PW0 + u to [0, pw_upper_us] and round to the stimulator's 1 us resolution."""
-    return np.rint(np.clip(pw0_us + u, 0.0, pw_upper_us))
+    """Round PW0 + u to the stimulator's 1 us resolution and saturate it to [0, pw_upper_us].
+
+    The result is the integer PW the stimulator delivers, never above ``pw_upper_us``.
+    """
+    return np.clip(np.rint(pw0_us + u), 0.0, math.floor(pw_upper_us))
 
 
 @dataclass(frozen=True)
@@ -114,8 +117,9 @@ class RiseController:
 
     Notes
     -----
-    A non-finite reference or angle cannot be controlled: :meth:`step` then returns 0 us (no
-    stimulation) and leaves the state untouched. Stopping the run is the bridge's decision.
+    A non-finite reference or angle (or one so large that the law overflows) cannot be controlled:
+    :meth:`step` then returns 0 us (no stimulation) and leaves the state untouched. Stopping the
+    run is the bridge's decision.
     """
 
     def __init__(
@@ -147,21 +151,21 @@ class RiseController:
         if not math.isfinite(e1):
             return 0.0
         g = self.gains
-        if not self._started:
-            # k = 0: no previous error, so d[0] = 0, and e2[0] is the offset u subtracts.
-            self._e1_prev = e1
-            self._e2_0 = g.alpha1 * e1
-            self._started = True
-        d, e2, v, u = rise_law(
-            e1, self._e1_prev, self._d_prev, self._v_prev, self._e2_0,
-            g.alpha1, g.alpha2, g.ks, g.beta, self.ts_s, self.tau_s,
-        )
+        # k = 0 has no previous error, so d[0] = 0, and e2[0] is the offset that u subtracts.
+        e1_prev, e2_0 = (self._e1_prev, self._e2_0) if self._started else (e1, g.alpha1 * e1)
+        with np.errstate(over="ignore", invalid="ignore"):
+            d, e2, v, u = rise_law(e1, e1_prev, self._d_prev, self._v_prev, e2_0,
+                                   g.alpha1, g.alpha2, g.ks, g.beta, self.ts_s, self.tau_s)
+        if not math.isfinite(u):
+            return 0.0  # absurd input overflowed the law: deliver nothing, keep the state
         pw = float(deliver_pw(self.pw0_us, float(u), self.pw_upper_us))
         if self.anti_windup and _pushes_into_saturation(self.pw0_us + u, v - self._v_prev,
                                                         self.pw_upper_us):
             v = self._v_prev
-            u = (g.ks + 1.0) * (e2 - self._e2_0) + v
-        self._e1_prev, self._d_prev, self._v_prev = e1, float(d), float(v)
+            u = (g.ks + 1.0) * (e2 - e2_0) + v
+        self._started = True
+        self._e1_prev, self._e2_0 = e1, e2_0
+        self._d_prev, self._v_prev = float(d), float(v)
         self.last_u_us = float(u)
         return pw
 
@@ -202,7 +206,7 @@ class RiseControllerBatch:
     def reset(self) -> None:
         """Forget the run for every row."""
         n = self.gains.shape[0]
-        self._started = False
+        self._started = np.zeros(n, dtype=bool)
         self._e1_prev = np.zeros(n)
         self._d_prev = np.zeros(n)
         self._v_prev = np.zeros(n)
@@ -211,22 +215,23 @@ class RiseControllerBatch:
     def step(self, theta_d_rad: float | FloatArray, theta_rad: FloatArray) -> FloatArray:
         """Advance every row by one sample; return the PW of each row (us), shape (B,).
 
-        Rows whose error is not finite deliver 0 us and keep their state.
+        Rows whose error or control signal is not finite deliver 0 us and keep their state,
+        exactly as :meth:`RiseController.step` does.
         """
-        e1 = np.broadcast_to(np.asarray(theta_d_rad, dtype=np.float64)
-                             - np.asarray(theta_rad, dtype=np.float64), self._v_prev.shape)
-        finite = np.isfinite(e1)
-        e1 = np.where(finite, e1, 0.0)
-        if not self._started:
-            self._e1_prev = e1.copy()
-            self._e2_0 = self.alpha1 * e1
-            self._started = True
-        d, _e2, v, u = rise_law(
-            e1, self._e1_prev, self._d_prev, self._v_prev, self._e2_0,
-            self.alpha1, self.alpha2, self.ks, self.beta, self.ts_s, self.tau_s,
-        )
-        pw = deliver_pw(self.pw0_us, u, self.pw_upper_us)
-        self._e1_prev = np.where(finite, e1, self._e1_prev)
-        self._d_prev = np.where(finite, d, self._d_prev)
-        self._v_prev = np.where(finite, v, self._v_prev)
-        return np.where(finite, pw, 0.0)
+        with np.errstate(over="ignore", invalid="ignore"):
+            e1 = np.broadcast_to(np.asarray(theta_d_rad, dtype=np.float64)
+                                 - np.asarray(theta_rad, dtype=np.float64), self._v_prev.shape)
+            e1_prev = np.where(self._started, self._e1_prev, e1)
+            e2_0 = np.where(self._started, self._e2_0, self.alpha1 * e1)
+            d, _e2, v, u = rise_law(
+                e1, e1_prev, self._d_prev, self._v_prev, e2_0,
+                self.alpha1, self.alpha2, self.ks, self.beta, self.ts_s, self.tau_s,
+            )
+            ok = np.isfinite(u)
+            pw = deliver_pw(self.pw0_us, np.where(ok, u, 0.0), self.pw_upper_us)
+        self._started = self._started | ok
+        self._e1_prev = np.where(ok, e1, self._e1_prev)
+        self._e2_0 = np.where(ok, e2_0, self._e2_0)
+        self._d_prev = np.where(ok, d, self._d_prev)
+        self._v_prev = np.where(ok, v, self._v_prev)
+        return np.where(ok, pw, 0.0)
