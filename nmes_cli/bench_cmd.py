@@ -15,6 +15,7 @@ from typing import Any
 DEFAULT_TARGET = "tuning"
 TARGETS: dict[str, str] = {
     # name: "module:function"
+    "core": "nmes_cli.bench_core:run",
 }
 
 
