@@ -1,0 +1,616 @@
+"""Tuning the RISE gains on a patient's NARX model: the paper's IGA and CMA-ES beside it (SPEC 5).
+
+The improved genetic algorithm (Arcolezi et al., CoDIT 2019; EAAI 2021) in three stages:
+
+(I) **pre-processing**: a box of gain bounds consistent with RISE's stability conditions
+    (:data:`DEFAULT_BOX`: alpha1 in [0.5, 5], alpha2 in [1, 7], ks in [15, 80], beta in [1, 8]);
+    every individual ever created stays inside it.
+(II) **fast GA**: a random population of Np; each generation draws 2 parents by binary
+    tournament, crosses them over in the middle (genes alpha1, alpha2 | ks, beta), mutates one
+    gene of each child with probability Mr by a small or a medium step scaled to the box (then
+    absolute value and reflection into the box), and the 2 children replace the 2 worst
+    individuals. The best individual of each of the Ng generations joins the real initial
+    population (RIP).
+(III) **complete GA** on the RIP: duplicates removed (and the RIP topped up with the fast GA's
+    best distinct individuals to Ng, so that Ng candidates come out as in the paper), then Ng
+    generations of the same operators, where a child replaces the current worst only if it is
+    unique and better than it. k restarts of (II) + (III).
+
+Every generation's children are simulated as one batch on the fast path of
+:mod:`nmes.simulation`; the candidates returned are re-simulated on the float64 reference path,
+which gives the costs and trajectories shown and stored, and the final ranking.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from nmes.control import DEFAULT_TAU_S, DEFAULT_TS_S, RiseGains
+from nmes.narx import NarxMlp
+from nmes.references import Condition, Reference
+from nmes.simulation import (
+    ClosedLoopResult,
+    CostBreakdown,
+    result_cost,
+    simulate_closed_loop,
+    transient_s_of,
+)
+
+FloatArray = npt.NDArray[np.float64]
+ProgressCallback = Callable[[int, float], None]
+
+GAIN_NAMES = ("alpha1", "alpha2", "ks", "beta")
+DUPLICATE_TOL = 1e-3
+"""Two gain sets are duplicates when every gene differs by at most this fraction of the box."""
+
+
+@dataclass(frozen=True)
+class GainBox:
+    """Bounds of the four gains (alpha1, alpha2, ks, beta): the IGA's pre-processing stage."""
+
+    lower: tuple[float, float, float, float]
+    upper: tuple[float, float, float, float]
+
+    def __post_init__(self) -> None:
+        lo, hi = np.asarray(self.lower, float), np.asarray(self.upper, float)
+        if lo.shape != (4,) or hi.shape != (4,):
+            raise ValueError("a gain box needs 4 lower and 4 upper bounds")
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo > 0)
+                and np.all(hi > lo)):
+            raise ValueError(f"gain box bounds must be finite with 0 < lower < upper, got "
+                             f"{self.lower} / {self.upper}")
+
+    @property
+    def lo(self) -> FloatArray:
+        """Lower bounds as an array."""
+        return np.asarray(self.lower, dtype=np.float64)
+
+    @property
+    def hi(self) -> FloatArray:
+        """Upper bounds as an array."""
+        return np.asarray(self.upper, dtype=np.float64)
+
+    @property
+    def width(self) -> FloatArray:
+        """Upper minus lower bounds."""
+        return self.hi - self.lo
+
+    def sample(self, rng: np.random.Generator, n: int) -> FloatArray:
+        """``n`` gain sets drawn uniformly in the box, shape (n, 4)."""
+        return self.lo + rng.random((n, 4)) * self.width
+
+    def contains(self, genes: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+        """Whether each row of ``genes`` lies in the box (bounds included)."""
+        g = np.atleast_2d(np.asarray(genes, dtype=np.float64))
+        return np.all((g >= self.lo) & (g <= self.hi), axis=1)
+
+    def reflect(self, genes: npt.ArrayLike) -> FloatArray:
+        """Mirror genes that left the box back in at the bound they crossed (then clip)."""
+        g = np.asarray(genes, dtype=np.float64).copy()
+        g = np.where(g > self.hi, 2 * self.hi - g, g)
+        g = np.where(g < self.lo, 2 * self.lo - g, g)
+        return np.clip(g, self.lo, self.hi)
+
+    def to_dict(self) -> dict[str, list[float]]:
+        """``{gain: [lower, upper]}``."""
+        return {n: [lo, hi] for n, lo, hi in zip(GAIN_NAMES, self.lower, self.upper, strict=True)}
+
+
+DEFAULT_BOX = GainBox(lower=(0.5, 1.0, 15.0, 1.0), upper=(5.0, 7.0, 80.0, 8.0))
+"""SPEC 5's default box: alpha1 > 1/2 and alpha2 > 1 (RISE conditions), ks and beta spanning the
+study's tuned gains (ks 20-77, beta 1.0-5.5) with margin."""
+
+
+@dataclass(frozen=True)
+class IgaSettings:
+    """Parameters of the IGA.
+
+    Attributes
+    ----------
+    population : Np, size of the fast GA's random population (>= 2).
+    mutation_rate : Mr, probability that a child has one gene mutated.
+    generations : Ng, generations of the fast GA = size of the RIP = candidates returned.
+    restarts : k, runs of fast GA + complete GA.
+    complete_generations : generations of the complete GA (default: Ng).
+    small_step, medium_step : mutation step bounds as fractions of the box width; a mutation
+        draws one of the two with equal probability, then a step uniform in +-that bound.
+    """
+
+    population: int
+    mutation_rate: float
+    generations: int
+    restarts: int = 1
+    complete_generations: int | None = None
+    small_step: float = 0.05
+    medium_step: float = 0.2
+
+    def __post_init__(self) -> None:
+        if self.population < 2 or self.generations < 1 or self.restarts < 1:
+            raise ValueError("IGA needs population >= 2, generations >= 1 and restarts >= 1")
+        if not 0.0 <= self.mutation_rate <= 1.0:
+            raise ValueError(f"mutation_rate must be in [0, 1], got {self.mutation_rate}")
+        if self.complete_generations is not None and self.complete_generations < 0:
+            raise ValueError("complete_generations must be >= 0")
+        if not 0 < self.small_step <= self.medium_step <= 1:
+            raise ValueError("need 0 < small_step <= medium_step <= 1")
+
+    @property
+    def cga_generations(self) -> int:
+        """Generations of the complete GA."""
+        return self.generations if self.complete_generations is None else self.complete_generations
+
+    @property
+    def evaluation_budget(self) -> int:
+        """Closed-loop simulations one IGA run makes (every child is simulated)."""
+        return self.restarts * (self.population + 2 * self.generations
+                                + 2 * self.cga_generations)
+
+
+PRESETS: dict[str, IgaSettings] = {
+    "first-session": IgaSettings(population=8, mutation_rate=0.5, generations=6, restarts=1),
+    "later-session": IgaSettings(population=10, mutation_rate=0.3, generations=30, restarts=1),
+}
+"""The paper's settings: first session (time-critical) and later sessions (offline)."""
+
+
+def preset_settings(preset: str | IgaSettings) -> IgaSettings:
+    """Settings of a named preset (or the settings themselves)."""
+    if isinstance(preset, IgaSettings):
+        return preset
+    if preset not in PRESETS:
+        raise ValueError(f"unknown IGA preset {preset!r}; known: {', '.join(PRESETS)}")
+    return PRESETS[preset]
+
+
+# --- objective -------------------------------------------------------------------------------
+
+class Objective:
+    """Closed-loop cost of gain sets on one model and one reference (SPEC 5), with a counter.
+
+    Calling it simulates a batch on the fast path and returns the costs;
+    :meth:`resimulate` runs the float64 reference path for what is shown or stored.
+    """
+
+    def __init__(
+        self, model: NarxMlp, reference: Reference | str,
+        condition: Condition | str = Condition.HEALTHY, *, pw0_us: float, pw_upper_us: float,
+        ts_s: float = DEFAULT_TS_S, tau_s: float = DEFAULT_TAU_S, duration_s: float | None = None,
+    ) -> None:
+        self.model = model
+        self.reference = Reference(reference).value
+        self.condition = Condition(condition).value
+        self.transient_s = transient_s_of(self.reference)
+        self.sim_kwargs: dict[str, Any] = dict(
+            condition=self.condition, pw0_us=pw0_us, pw_upper_us=pw_upper_us, ts_s=ts_s,
+            tau_s=tau_s, duration_s=duration_s)
+        self.evaluations = 0
+        self.reference_evaluations = 0
+
+    def __call__(self, genes: npt.ArrayLike) -> FloatArray:
+        """Fast-path costs of the rows of ``genes`` (B, 4)."""
+        g = np.atleast_2d(np.asarray(genes, dtype=np.float64))
+        result = simulate_closed_loop(self.model, g, self.reference, fast=True, **self.sim_kwargs)
+        self.evaluations += g.shape[0]
+        return result_cost(result, self.transient_s).cost
+
+    def resimulate(self, genes: npt.ArrayLike) -> tuple[ClosedLoopResult, CostBreakdown]:
+        """Reference-path trajectories and costs of the rows of ``genes``."""
+        g = np.atleast_2d(np.asarray(genes, dtype=np.float64))
+        result = simulate_closed_loop(self.model, g, self.reference, fast=False,
+                                      **self.sim_kwargs)
+        self.reference_evaluations += g.shape[0]
+        return result, result_cost(result, self.transient_s)
+
+
+# --- results ---------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Candidate:
+    """One ranked gain set with its reference-path simulation."""
+
+    gains: RiseGains
+    cost: float
+    rmse_deg: float
+    transient_rmse_deg: float
+    fast_cost: float
+    t_s: FloatArray = field(repr=False)
+    angle_deg: FloatArray = field(repr=False)
+    pw_us: FloatArray = field(repr=False)
+
+    def to_dict(self, *, trajectories: bool = False) -> dict[str, Any]:
+        """JSON-ready dict; the trajectories (lists, NaN as null) only when asked."""
+        d: dict[str, Any] = {
+            "gains": dict(zip(GAIN_NAMES, self.gains.as_tuple(), strict=True)),
+            "cost": _finite_or_none(self.cost),
+            "rmse_deg": _finite_or_none(self.rmse_deg),
+            "transient_rmse_deg": _finite_or_none(self.transient_rmse_deg),
+            "fast_cost": _finite_or_none(self.fast_cost),
+        }
+        if trajectories:
+            d["angle_deg"] = [_finite_or_none(v) for v in self.angle_deg.tolist()]
+            d["pw_us"] = self.pw_us.tolist()
+        return d
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+@dataclass(frozen=True)
+class TuningResult:
+    """Ranked candidates of one tuning (best first) and how they were found.
+
+    ``evaluations`` counts fast-path closed-loop simulations (the optimiser's budget),
+    ``reference_evaluations`` the re-simulations on the reference path.
+    ``fast_cost_max_rel_diff`` is the largest relative difference between the fast-path and the
+    reference-path cost over the candidates (a check of the fast path, see nmes.simulation).
+    """
+
+    optimizer: str
+    reference: str
+    condition: str
+    seed: int
+    candidates: list[Candidate]
+    evaluations: int
+    reference_evaluations: int
+    elapsed_s: float
+    t_s: FloatArray = field(repr=False)
+    ref_deg: FloatArray = field(repr=False)
+    box: GainBox = DEFAULT_BOX
+    settings: dict[str, Any] = field(default_factory=dict)
+    fast_cost_max_rel_diff: float = 0.0
+
+    @property
+    def best(self) -> Candidate:
+        """The top-ranked candidate."""
+        return self.candidates[0]
+
+    def to_dict(self, *, trajectories: bool = False) -> dict[str, Any]:
+        """JSON-ready dict of the result; trajectories (t_s, ref_deg, per candidate) if asked."""
+        d: dict[str, Any] = {
+            "optimizer": self.optimizer, "reference": self.reference,
+            "condition": self.condition, "seed": self.seed, "settings": self.settings,
+            "box": self.box.to_dict(), "evaluations": self.evaluations,
+            "reference_evaluations": self.reference_evaluations,
+            "elapsed_s": self.elapsed_s, "fast_cost_max_rel_diff": self.fast_cost_max_rel_diff,
+            "candidates": [c.to_dict(trajectories=trajectories) for c in self.candidates],
+        }
+        if trajectories:
+            d["t_s"] = self.t_s.tolist()
+            d["ref_deg"] = self.ref_deg.tolist()
+        return d
+
+
+# --- genetic operators -----------------------------------------------------------------------
+
+def tournament(costs: FloatArray, rng: np.random.Generator, size: int = 2,
+               exclude: int | None = None) -> int:
+    """Index of the best of ``size`` individuals drawn at random (without ``exclude``)."""
+    pool = np.arange(costs.size) if exclude is None else np.delete(np.arange(costs.size), exclude)
+    drawn = rng.choice(pool, size=min(size, pool.size), replace=False)
+    return int(drawn[np.argmin(costs[drawn])])
+
+
+def select_parents(costs: FloatArray, rng: np.random.Generator) -> tuple[int, int]:
+    """Two distinct parents, each the winner of a binary tournament."""
+    first = tournament(costs, rng)
+    return first, tournament(costs, rng, exclude=first)
+
+
+def crossover(parent1: FloatArray, parent2: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Single-point crossover in the middle: (alpha1, alpha2) of one, (ks, beta) of the other."""
+    child1 = np.concatenate((parent1[:2], parent2[2:]))
+    child2 = np.concatenate((parent2[:2], parent1[2:]))
+    return child1, child2
+
+
+def mutate(genes: FloatArray, box: GainBox, rate: float, rng: np.random.Generator,
+           small_step: float = 0.05, medium_step: float = 0.2) -> FloatArray:
+    """With probability ``rate``, move one random gene by a small or medium step.
+
+    The step is uniform in +-(small_step or medium_step) x the gene's box width; the result is
+    made positive (absolute value, as in the paper) and reflected back into the box.
+    """
+    g = np.asarray(genes, dtype=np.float64).copy()
+    if rng.random() < rate:
+        i = int(rng.integers(4))
+        bound = small_step if rng.random() < 0.5 else medium_step
+        g[i] = abs(g[i] + bound * box.width[i] * rng.uniform(-1.0, 1.0))
+        g = box.reflect(g)
+    return g
+
+
+def is_duplicate(genes: FloatArray, population: FloatArray, box: GainBox) -> bool:
+    """Whether ``genes`` equals a row of ``population`` within :data:`DUPLICATE_TOL` of the box."""
+    if population.size == 0:
+        return False
+    diff = np.abs(np.atleast_2d(population) - genes) / box.width
+    return bool(np.any(np.all(diff <= DUPLICATE_TOL, axis=1)))
+
+
+def unique_rows(genes: FloatArray, costs: FloatArray,
+                box: GainBox) -> tuple[FloatArray, FloatArray]:
+    """Rows of ``genes`` without duplicates, best cost first (keeps the first of equal ones)."""
+    order = np.argsort(costs, kind="stable")
+    keep: list[int] = []
+    for i in order:
+        if not is_duplicate(genes[i], genes[keep], box):
+            keep.append(int(i))
+    return genes[keep].copy(), costs[keep].copy()
+
+
+def replace_two_worst(population: FloatArray, costs: FloatArray, children: FloatArray,
+                      child_costs: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Fast GA replacement: the children take the places of the 2 worst, unconditionally."""
+    pop, c = population.copy(), costs.copy()
+    worst = np.argsort(c, kind="stable")[-len(children):]
+    pop[worst] = children
+    c[worst] = child_costs
+    return pop, c
+
+
+def accept_children(population: FloatArray, costs: FloatArray, children: FloatArray,
+                    child_costs: FloatArray, box: GainBox) -> tuple[FloatArray, FloatArray, int]:
+    """Complete GA replacement: a child replaces the current worst if unique and better.
+
+    Returns the new population, its costs and the number of children accepted.
+    """
+    pop, c = population.copy(), costs.copy()
+    accepted = 0
+    for child, cost in zip(children, child_costs, strict=True):
+        worst = int(np.argmax(c))
+        if cost < c[worst] and not is_duplicate(child, pop, box):
+            pop[worst], c[worst] = child, cost
+            accepted += 1
+    return pop, c, accepted
+
+
+def _offspring(population: FloatArray, costs: FloatArray, box: GainBox, settings: IgaSettings,
+               rng: np.random.Generator) -> FloatArray:
+    i, j = select_parents(costs, rng)
+    children = crossover(population[i], population[j])
+    return np.stack([mutate(c, box, settings.mutation_rate, rng, settings.small_step,
+                            settings.medium_step) for c in children])
+
+
+# --- the IGA ---------------------------------------------------------------------------------
+
+Evaluate = Callable[[FloatArray], FloatArray]
+
+
+class _Generations:
+    """Counts generations across stages and restarts and reports them to ``progress``."""
+
+    def __init__(self, progress: ProgressCallback | None) -> None:
+        self.progress = progress
+        self.count = 0
+
+    def done(self, best_cost: float) -> None:
+        self.count += 1
+        if self.progress is not None:
+            self.progress(self.count, float(best_cost))
+
+
+def fast_ga(evaluate: Evaluate, box: GainBox, settings: IgaSettings, rng: np.random.Generator,
+            generations: _Generations | None = None,
+            ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Stage (II). Returns the RIP (genes, costs) and the final population (genes, costs)."""
+    gens = generations or _Generations(None)
+    pop = box.sample(rng, settings.population)
+    costs = evaluate(pop)
+    rip_genes, rip_costs = [], []
+    for _ in range(settings.generations):
+        children = _offspring(pop, costs, box, settings, rng)
+        pop, costs = replace_two_worst(pop, costs, children, evaluate(children))
+        best = int(np.argmin(costs))
+        rip_genes.append(pop[best].copy())
+        rip_costs.append(costs[best])
+        gens.done(costs[best])
+    return np.array(rip_genes), np.array(rip_costs), pop, costs
+
+
+def complete_ga(evaluate: Evaluate, population: FloatArray, costs: FloatArray, box: GainBox,
+                settings: IgaSettings, rng: np.random.Generator,
+                generations: _Generations | None = None) -> tuple[FloatArray, FloatArray]:
+    """Stage (III) on a duplicate-free population; returns it after the complete GA."""
+    gens = generations or _Generations(None)
+    pop, c = population.copy(), costs.copy()
+    if pop.shape[0] < 2:
+        return pop, c  # nothing to cross over: the fast GA converged to one gain set
+    for _ in range(settings.cga_generations):
+        children = _offspring(pop, c, box, settings, rng)
+        pop, c, _n = accept_children(pop, c, children, evaluate(children), box)
+        gens.done(float(np.min(c)))
+    return pop, c
+
+
+def real_initial_population(rip_genes: FloatArray, rip_costs: FloatArray, final_genes: FloatArray,
+                            final_costs: FloatArray, box: GainBox, size: int,
+                            ) -> tuple[FloatArray, FloatArray]:
+    """The RIP without duplicates, topped up to ``size`` with the fast GA's best distinct ones."""
+    genes, costs = unique_rows(rip_genes, rip_costs, box)
+    for i in np.argsort(final_costs, kind="stable"):
+        if genes.shape[0] >= size:
+            break
+        if not is_duplicate(final_genes[i], genes, box):
+            genes = np.vstack((genes, final_genes[i]))
+            costs = np.append(costs, final_costs[i])
+    return genes, costs
+
+
+def run_iga(evaluate: Evaluate, box: GainBox, settings: IgaSettings, rng: np.random.Generator,
+            progress: ProgressCallback | None = None) -> tuple[FloatArray, FloatArray]:
+    """All k restarts of (II) + (III) on any objective; returns up to Ng distinct finalists.
+
+    The finalists are the complete GA's final populations (of every restart), ranked; when
+    they hold fewer than Ng distinct gain sets, the best other distinct gain sets the IGA
+    evaluated fill the list, so that the clinician sees Ng candidates as in the paper.
+    """
+    gens = _Generations(progress)
+    seen_g: list[FloatArray] = []
+    seen_c: list[FloatArray] = []
+
+    def recorded(genes: FloatArray) -> FloatArray:
+        costs = evaluate(genes)
+        seen_g.append(np.atleast_2d(genes))
+        seen_c.append(costs)
+        return costs
+
+    final_g, final_c = [], []
+    for _ in range(settings.restarts):
+        rip_g, rip_c, fin_g, fin_c = fast_ga(recorded, box, settings, rng, gens)
+        pop, c = real_initial_population(rip_g, rip_c, fin_g, fin_c, box, settings.generations)
+        pop, c = complete_ga(recorded, pop, c, box, settings, rng, gens)
+        final_g.append(pop)
+        final_c.append(c)
+    genes, costs = unique_rows(np.vstack(final_g), np.concatenate(final_c), box)
+    others_g, others_c = unique_rows(np.vstack(seen_g), np.concatenate(seen_c), box)
+    for g, c in zip(others_g, others_c, strict=True):
+        if genes.shape[0] >= settings.generations:
+            break
+        if not is_duplicate(g, genes, box):
+            genes, costs = np.vstack((genes, g)), np.append(costs, c)
+    order = np.argsort(costs, kind="stable")[:settings.generations]
+    return genes[order], costs[order]
+
+
+def tune_iga(
+    model: NarxMlp, reference: Reference | str, condition: Condition | str = Condition.HEALTHY,
+    *, pw0_us: float, pw_upper_us: float, preset: str | IgaSettings = "first-session",
+    seed: int = 0, progress: ProgressCallback | None = None, box: GainBox = DEFAULT_BOX,
+    ts_s: float = DEFAULT_TS_S, tau_s: float = DEFAULT_TAU_S, duration_s: float | None = None,
+) -> TuningResult:
+    """Tune the RISE gains of ``model`` for one reference with the IGA.
+
+    Parameters
+    ----------
+    model : the patient's NARX model.
+    reference, condition : the reference to track ("sine" or "step") and the patient condition.
+    pw0_us, pw_upper_us : rho_min (initial PW) and the session's upper bound (us).
+    preset : "first-session", "later-session" or explicit :class:`IgaSettings`.
+    seed : seed of the numpy Generator; the same seed gives the same result.
+    progress : called as ``progress(generation, best_cost)`` after every generation; an
+        exception raised inside it propagates and so cancels the tuning.
+    box : bounds of the gains (stage I).
+    ts_s, tau_s, duration_s : controller sample time, derivative filter constant, run length
+        (default: the condition's run length).
+
+    Returns
+    -------
+    TuningResult with up to Ng distinct candidates, ranked on the reference path.
+    """
+    settings = preset_settings(preset)
+    start = time.perf_counter()
+    objective = Objective(model, reference, condition, pw0_us=pw0_us, pw_upper_us=pw_upper_us,
+                          ts_s=ts_s, tau_s=tau_s, duration_s=duration_s)
+    genes, costs = run_iga(objective, box, settings, np.random.default_rng(seed), progress)
+    meta = {"preset": preset if isinstance(preset, str) else None,
+            "population": settings.population, "mutation_rate": settings.mutation_rate,
+            "generations": settings.generations, "restarts": settings.restarts,
+            "complete_generations": settings.cga_generations}
+    return _finalise("iga", objective, genes, costs, seed, box, meta, start)
+
+
+def _finalise(optimizer: str, objective: Objective, genes: FloatArray, fast_costs: FloatArray,
+              seed: int, box: GainBox, settings: dict[str, Any], start: float) -> TuningResult:
+    """Re-simulate the finalists on the reference path and rank them by that cost."""
+    result, breakdown = objective.resimulate(genes)
+    order = np.argsort(breakdown.cost, kind="stable")
+    candidates = [
+        Candidate(gains=RiseGains(*(float(v) for v in genes[i])), cost=float(breakdown.cost[i]),
+                  rmse_deg=float(breakdown.rmse_deg[i]),
+                  transient_rmse_deg=float(breakdown.transient_rmse_deg[i]),
+                  fast_cost=float(fast_costs[i]), t_s=result.t_s, angle_deg=result.angle_deg[i],
+                  pw_us=result.pw_us[i])
+        for i in order
+    ]
+    rel = np.abs(fast_costs - breakdown.cost) / np.maximum(np.abs(breakdown.cost), 1e-12)
+    return TuningResult(
+        optimizer=optimizer, reference=objective.reference, condition=objective.condition,
+        seed=seed, candidates=candidates, evaluations=objective.evaluations,
+        reference_evaluations=objective.reference_evaluations,
+        elapsed_s=time.perf_counter() - start, t_s=result.t_s, ref_deg=result.ref_deg, box=box,
+        settings=settings, fast_cost_max_rel_diff=float(np.max(rel)),
+    )
+
+
+# --- baselines on the same budget ------------------------------------------------------------
+
+def _budget(budget: int | None, preset: str | IgaSettings) -> int:
+    n = preset_settings(preset).evaluation_budget if budget is None else int(budget)
+    if n < 1:
+        raise ValueError(f"the evaluation budget must be >= 1, got {n}")
+    return n
+
+
+def tune_cmaes(
+    model: NarxMlp, reference: Reference | str, condition: Condition | str = Condition.HEALTHY,
+    *, pw0_us: float, pw_upper_us: float, budget: int | None = None,
+    preset: str | IgaSettings = "first-session", seed: int = 0,
+    progress: ProgressCallback | None = None, box: GainBox = DEFAULT_BOX,
+    ts_s: float = DEFAULT_TS_S, tau_s: float = DEFAULT_TAU_S, duration_s: float | None = None,
+    n_candidates: int | None = None,
+) -> TuningResult:
+    """Tune with CMA-ES (``cmaes`` package) on the same box, objective and budget as the IGA.
+
+    CMA-ES searches the box scaled to [0, 1]^4 (the gains' ranges differ by a factor of 15),
+    starting at its centre with sigma 0.25 and its default population size. ``budget`` defaults
+    to the IGA's evaluation count for ``preset``; the best ``n_candidates`` (default: the
+    preset's Ng) distinct gain sets are returned, re-simulated on the reference path.
+    """
+    from cmaes import CMA
+
+    settings = preset_settings(preset)
+    n_eval = _budget(budget, preset)
+    start = time.perf_counter()
+    objective = Objective(model, reference, condition, pw0_us=pw0_us, pw_upper_us=pw_upper_us,
+                          ts_s=ts_s, tau_s=tau_s, duration_s=duration_s)
+    opt = CMA(mean=np.full(4, 0.5), sigma=0.25, bounds=np.tile([0.0, 1.0], (4, 1)), seed=seed)
+    gens = _Generations(progress)
+    seen_g, seen_c = [], []
+    while objective.evaluations < n_eval:
+        n = min(opt.population_size, n_eval - objective.evaluations)
+        xs = np.array([opt.ask() for _ in range(n)])
+        genes = box.reflect(box.lo + xs * box.width)
+        costs = objective(genes)
+        seen_g.append(genes)
+        seen_c.append(costs)
+        if n == opt.population_size:
+            opt.tell(list(zip(xs, costs, strict=True)))
+        gens.done(float(np.min(np.concatenate(seen_c))))
+    keep = settings.generations if n_candidates is None else n_candidates
+    genes, costs = unique_rows(np.vstack(seen_g), np.concatenate(seen_c), box)
+    meta = {"budget": n_eval, "population": opt.population_size, "sigma0": 0.25}
+    return _finalise("cmaes", objective, genes[:keep], costs[:keep], seed, box, meta, start)
+
+
+def tune_random(
+    model: NarxMlp, reference: Reference | str, condition: Condition | str = Condition.HEALTHY,
+    *, pw0_us: float, pw_upper_us: float, budget: int | None = None,
+    preset: str | IgaSettings = "first-session", seed: int = 0, box: GainBox = DEFAULT_BOX,
+    ts_s: float = DEFAULT_TS_S, tau_s: float = DEFAULT_TAU_S, duration_s: float | None = None,
+    n_candidates: int | None = None,
+) -> TuningResult:
+    """Baseline: ``budget`` gain sets drawn uniformly in the box, the best returned."""
+    settings = preset_settings(preset)
+    n_eval = _budget(budget, preset)
+    start = time.perf_counter()
+    objective = Objective(model, reference, condition, pw0_us=pw0_us, pw_upper_us=pw_upper_us,
+                          ts_s=ts_s, tau_s=tau_s, duration_s=duration_s)
+    genes = box.sample(np.random.default_rng(seed), n_eval)
+    genes, costs = unique_rows(genes, objective(genes), box)
+    keep = settings.generations if n_candidates is None else n_candidates
+    return _finalise("random", objective, genes[:keep], costs[:keep], seed, box,
+                     {"budget": n_eval}, start)
+
+
+OPTIMIZERS: dict[str, Callable[..., TuningResult]] = {
+    "iga": tune_iga, "cmaes": tune_cmaes, "random": tune_random,
+}

@@ -1,0 +1,271 @@
+"""The IGA (SPEC 5): operators, stages, presets, penalties, determinism, and that it optimises."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from nmes.narx import NarxMlp
+from nmes.simulation import UNSTABLE_COST
+from nmes.tuning import (
+    DEFAULT_BOX,
+    PRESETS,
+    GainBox,
+    IgaSettings,
+    accept_children,
+    complete_ga,
+    crossover,
+    fast_ga,
+    is_duplicate,
+    mutate,
+    real_initial_population,
+    replace_two_worst,
+    run_iga,
+    tune_cmaes,
+    tune_iga,
+    tune_random,
+)
+from tests.unit.test_simulation import first_order_model
+
+PW = {"pw0_us": 120.0, "pw_upper_us": 300.0}
+
+
+def sphere(box: GainBox,
+           centre: np.ndarray) -> tuple[list[int], Callable[[np.ndarray], np.ndarray]]:
+    """A cheap objective on the box (squared distance to ``centre`` in box units), counted."""
+    calls = [0]
+
+    def evaluate(genes: np.ndarray) -> np.ndarray:
+        g = np.atleast_2d(genes)
+        calls[0] += g.shape[0]
+        return np.asarray(np.sum(((g - centre) / box.width) ** 2, axis=1))
+    return calls, evaluate
+
+
+@pytest.fixture(scope="module")
+def model() -> NarxMlp:
+    return first_order_model()
+
+
+def test_presets_match_the_paper() -> None:
+    first, later = PRESETS["first-session"], PRESETS["later-session"]
+    assert (first.population, first.mutation_rate, first.generations, first.restarts) == \
+        (8, 0.5, 6, 1)
+    assert (later.population, later.mutation_rate, later.generations, later.restarts) == \
+        (10, 0.3, 30, 1)
+
+
+def test_default_box_is_the_documented_one() -> None:
+    assert DEFAULT_BOX.lower == (0.5, 1.0, 15.0, 1.0)
+    assert DEFAULT_BOX.upper == (5.0, 7.0, 80.0, 8.0)
+    with pytest.raises(ValueError, match="lower < upper"):
+        GainBox(lower=(1.0, 1.0, 1.0, 1.0), upper=(0.5, 2.0, 2.0, 2.0))
+
+
+def test_crossover_is_in_the_middle() -> None:
+    p1, p2 = np.array([1.0, 2.0, 3.0, 4.0]), np.array([10.0, 20.0, 30.0, 40.0])
+    c1, c2 = crossover(p1, p2)
+    np.testing.assert_array_equal(c1, [1.0, 2.0, 30.0, 40.0])
+    np.testing.assert_array_equal(c2, [10.0, 20.0, 3.0, 4.0])
+
+
+@settings(max_examples=200, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), rate=st.floats(0.0, 1.0),
+       u=st.lists(st.floats(0.0, 1.0), min_size=4, max_size=4))
+def test_mutation_stays_in_the_box_and_moves_at_most_one_gene(seed: int, rate: float,
+                                                               u: list[float]) -> None:
+    box = DEFAULT_BOX
+    genes = box.lo + np.array(u) * box.width
+    out = mutate(genes, box, rate, np.random.default_rng(seed), 0.05, 1.0)
+    assert box.contains(out)[0]
+    assert np.count_nonzero(out != genes) <= 1
+    assert np.all(np.abs(out - genes) <= box.width)
+
+
+def test_mutation_rate_zero_and_one() -> None:
+    rng = np.random.default_rng(3)
+    genes = DEFAULT_BOX.lo + 0.5 * DEFAULT_BOX.width
+    assert all(np.array_equal(mutate(genes, DEFAULT_BOX, 0.0, rng), genes) for _ in range(50))
+    changed = [np.count_nonzero(mutate(genes, DEFAULT_BOX, 1.0, rng) != genes)
+               for _ in range(200)]
+    assert set(changed) == {1}
+
+
+def test_mutation_reflects_at_the_lower_bound() -> None:
+    box = DEFAULT_BOX
+    # absolute value then reflection: alpha1 at the bound pushed below comes back above it
+    rng = np.random.default_rng(0)
+    outs = np.array([mutate(box.lo.copy(), box, 1.0, rng, 0.2, 0.2) for _ in range(300)])
+    assert np.all(outs >= box.lo) and np.any(outs > box.lo)
+
+
+def test_fast_ga_replaces_the_two_worst() -> None:
+    pop = np.arange(20, dtype=float).reshape(5, 4) + 1
+    costs = np.array([3.0, 9.0, 1.0, 7.0, 5.0])
+    children = np.array([[0.1] * 4, [0.2] * 4])
+    new_pop, new_costs = replace_two_worst(pop, costs, children, np.array([8.0, 20.0]))
+    # rows 1 (cost 9) and 3 (cost 7) were the worst: replaced even by worse children
+    assert sorted(new_costs.tolist()) == [1.0, 3.0, 5.0, 8.0, 20.0]
+    np.testing.assert_array_equal(new_pop[[0, 2, 4]], pop[[0, 2, 4]])
+    assert {tuple(r) for r in new_pop[[1, 3]]} == {tuple(r) for r in children}
+
+
+def test_complete_ga_rejects_duplicates_and_non_improving_children() -> None:
+    box = DEFAULT_BOX
+    pop = box.lo + np.array([[0.1] * 4, [0.5] * 4, [0.9] * 4]) * box.width
+    costs = np.array([1.0, 2.0, 3.0])
+    near_copy = pop[0] + 1e-4 * box.width
+    worse = box.lo + 0.3 * box.width
+    new_pop, new_costs, n = accept_children(pop, costs, np.stack([near_copy, worse]),
+                                            np.array([0.5, 3.5]), box)
+    assert n == 0
+    np.testing.assert_array_equal(new_pop, pop)
+    better = box.lo + 0.3 * box.width
+    new_pop, new_costs, n = accept_children(pop, costs, better[None], np.array([2.5]), box)
+    assert n == 1
+    np.testing.assert_array_equal(new_pop[2], better)  # took the worst's place
+    assert new_costs.tolist() == [1.0, 2.0, 2.5]
+
+
+def test_rip_gets_the_best_of_each_generation() -> None:
+    box = DEFAULT_BOX
+    _calls, evaluate = sphere(box, box.lo + 0.3 * box.width)
+    reported: list[tuple[int, float]] = []
+    s = IgaSettings(population=8, mutation_rate=0.5, generations=12)
+    rip_g, rip_c, _fin_g, fin_c = fast_ga(evaluate, box, s, np.random.default_rng(1),
+                                         None)
+    assert rip_g.shape == (12, 4)
+    np.testing.assert_allclose(evaluate(rip_g), rip_c)
+    # the best of the last generation is the best of the final population
+    assert rip_c[-1] == fin_c.min()
+    # the best is never among the 2 worst of 8, so the RIP's costs never get worse
+    assert np.all(np.diff(rip_c) <= 0)
+    # the same through the progress callback of the whole IGA
+    run_iga(evaluate, box, s, np.random.default_rng(1), lambda g, c: reported.append((g, c)))
+    assert [g for g, _ in reported] == list(range(1, 25))
+    np.testing.assert_allclose([c for _, c in reported[:12]], rip_c)
+
+
+def test_real_initial_population_is_unique_and_topped_up() -> None:
+    box = DEFAULT_BOX
+    a, b = box.lo + 0.2 * box.width, box.lo + 0.6 * box.width
+    rip_g, rip_c = np.stack([a, a, a, b]), np.array([1.0, 1.0, 1.0, 2.0])
+    fin_g = np.stack([a, box.lo + 0.7 * box.width, box.lo + 0.9 * box.width])
+    fin_c = np.array([1.0, 4.0, 3.0])
+    genes, costs = real_initial_population(rip_g, rip_c, fin_g, fin_c, box, size=3)
+    assert costs.tolist() == [1.0, 2.0, 3.0]
+    assert not any(is_duplicate(genes[i], np.delete(genes, i, axis=0), box) for i in range(3))
+
+
+def test_complete_ga_never_worsens_the_population() -> None:
+    box = DEFAULT_BOX
+    _calls, evaluate = sphere(box, box.lo + 0.5 * box.width)
+    pop = box.sample(np.random.default_rng(0), 6)
+    costs = evaluate(pop)
+    s = IgaSettings(population=6, mutation_rate=0.5, generations=6, complete_generations=40)
+    new_pop, new_costs = complete_ga(evaluate, pop, costs, box, s, np.random.default_rng(0))
+    assert np.sort(new_costs)[-1] <= np.sort(costs)[-1]
+    assert new_costs.min() <= costs.min()
+    assert box.contains(new_pop).all()
+
+
+def test_iga_beats_random_sampling_on_the_same_budget_cheap_objective() -> None:
+    box = DEFAULT_BOX
+    s = PRESETS["later-session"]
+    iga_best, rnd_best = [], []
+    for seed in range(20):
+        centre = box.sample(np.random.default_rng(100 + seed), 1)[0]
+        calls, evaluate = sphere(box, centre)
+        _genes, costs = run_iga(evaluate, box, s, np.random.default_rng(seed))
+        assert calls[0] == s.evaluation_budget
+        rnd = evaluate(box.sample(np.random.default_rng(seed), s.evaluation_budget))
+        iga_best.append(costs[0])
+        rnd_best.append(rnd.min())
+    assert np.median(iga_best) < np.median(rnd_best)
+
+
+def test_iga_beats_random_sampling_on_a_model(model: NarxMlp) -> None:
+    iga, rnd = [], []
+    for seed in range(3):
+        iga.append(tune_iga(model, "sine", preset="later-session", seed=seed, duration_s=20.0,
+                            **PW).best.cost)
+        rnd.append(tune_random(model, "sine", preset="later-session", seed=seed,
+                               duration_s=20.0, **PW).best.cost)
+    print(f"best cost, IGA {np.round(iga, 3)} vs random {np.round(rnd, 3)}")
+    assert np.mean(iga) < np.mean(rnd)
+
+
+def test_tune_iga_result(model: NarxMlp) -> None:
+    res = tune_iga(model, "step", seed=4, duration_s=15.0, **PW)
+    s = PRESETS["first-session"]
+    assert res.evaluations == s.evaluation_budget == 8 + 12 + 12
+    assert len(res.candidates) == s.generations
+    assert res.reference_evaluations == len(res.candidates)
+    costs = [c.cost for c in res.candidates]
+    assert costs == sorted(costs)
+    assert all(DEFAULT_BOX.contains(list(c.gains.as_tuple()))[0] for c in res.candidates)
+    # costs shown are the reference path's, within the stated tolerance of the fast path's
+    assert res.fast_cost_max_rel_diff <= 0.01
+    best = res.best
+    assert best.angle_deg.shape == best.pw_us.shape == best.t_s.shape == (3000,)
+    text = json.dumps(res.to_dict(trajectories=True))
+    back = json.loads(text)
+    assert back["candidates"][0]["gains"]["ks"] == best.gains.ks
+    assert len(back["candidates"][0]["angle_deg"]) == 3000
+    assert "angle_deg" not in res.to_dict()["candidates"][0]
+
+
+def test_same_seed_same_result(model: NarxMlp) -> None:
+    a = tune_iga(model, "sine", seed=7, duration_s=10.0, **PW)
+    b = tune_iga(model, "sine", seed=7, duration_s=10.0, **PW)
+    c = tune_iga(model, "sine", seed=8, duration_s=10.0, **PW)
+    assert [x.gains for x in a.candidates] == [x.gains for x in b.candidates]
+    assert [x.cost for x in a.candidates] == [x.cost for x in b.candidates]
+    assert [x.gains for x in a.candidates] != [x.gains for x in c.candidates]
+
+
+def test_diverging_model_gets_a_finite_penalty() -> None:
+    diverging = NarxMlp(1, 1, 0.02, w1=np.zeros((2, 2)), b1=np.zeros(2), w2=np.zeros(2),
+                        b2=1.0, x_mean=np.zeros(2), x_std=np.ones(2), y_mean=0.0, y_std=1.0,
+                        residual=True)
+    res = tune_iga(diverging, "sine", seed=0, duration_s=10.0, **PW)
+    assert all(c.cost == UNSTABLE_COST for c in res.candidates)
+    json.dumps(res.to_dict(trajectories=True))  # NaN angles become null, still valid JSON
+
+
+def test_progress_can_cancel(model: NarxMlp) -> None:
+    class CancelledError(Exception):
+        pass
+
+    seen: list[int] = []
+
+    def progress(generation: int, best_cost: float) -> None:
+        seen.append(generation)
+        assert np.isfinite(best_cost)
+        if generation == 3:
+            raise CancelledError
+
+    with pytest.raises(CancelledError):
+        tune_iga(model, "sine", progress=progress, duration_s=5.0, **PW)
+    assert seen == [1, 2, 3]
+
+
+def test_cmaes_uses_the_same_box_and_budget(model: NarxMlp) -> None:
+    res = tune_cmaes(model, "sine", seed=0, duration_s=10.0, **PW)
+    assert res.evaluations == PRESETS["first-session"].evaluation_budget
+    assert res.optimizer == "cmaes"
+    assert all(DEFAULT_BOX.contains(list(c.gains.as_tuple()))[0] for c in res.candidates)
+    res = tune_cmaes(model, "sine", seed=0, duration_s=5.0, budget=13, n_candidates=3, **PW)
+    assert res.evaluations == 13 and len(res.candidates) == 3
+
+
+def test_unknown_preset_is_rejected(model: NarxMlp) -> None:
+    with pytest.raises(ValueError, match="unknown IGA preset"):
+        tune_iga(model, "sine", preset="weekly", **PW)
+    with pytest.raises(ValueError, match="population >= 2"):
+        IgaSettings(population=1, mutation_rate=0.5, generations=3)
