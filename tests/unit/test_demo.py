@@ -1,0 +1,24 @@
+"""The offline demo session: every step runs and the report holds the figures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from nmes_cli.main import main
+
+
+def test_demo_runs_a_whole_session_and_writes_the_report(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "demo.html"
+    assert main(["demo", "--condition", "sci", "--seed", "2", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "rho tests:" in printed and "identification run: 40 s" in printed
+    assert printed.count("RMSE") == 4  # sine and step, empirical and tuned
+    page = out.read_text()
+    assert page.count("plotly.js v") == 1          # plotly.js inlined once, no CDN
+    assert "<script src=" not in page             # nothing fetched at view time
+    assert page.count('class="plotly-graph-div"') == 6  # rho, identification, four runs
+    assert "knee angle (deg)" in page and "pulse width (us)" in page
