@@ -23,17 +23,19 @@ TIME_AXIS = "time (s)"
 
 
 def run_figure(recording: Recording, title: str, *, simulated_angle_deg: Sequence[float] | None
-               = None) -> go.Figure:
+               = None, show_reference: bool = True) -> go.Figure:
     """Angle and reference (top) and delivered PW (bottom) of one run against time.
 
     ``simulated_angle_deg`` (same length as the recording) adds the model's simulated response
-    beside the recorded one, as in the paper's simulated-vs-real figures.
+    beside the recorded one, as in the paper's simulated-vs-real figures. Open-loop runs (rho
+    tests, identification) have no reference: pass ``show_reference=False``.
     """
     fig = make_subplots(rows=2, cols=1, shared_xaxes=True, vertical_spacing=0.08,
                         row_heights=[0.62, 0.38])
     t = recording.t_s
-    fig.add_trace(go.Scatter(x=t, y=recording.ref_deg, name="reference",
-                             line={"dash": "dash", "color": "#444"}), row=1, col=1)
+    if show_reference:
+        fig.add_trace(go.Scatter(x=t, y=recording.ref_deg, name="reference",
+                                 line={"dash": "dash", "color": "#444"}), row=1, col=1)
     fig.add_trace(go.Scatter(x=t, y=recording.angle_deg, name="knee angle",
                              line={"color": "#1f77b4"}), row=1, col=1)
     if simulated_angle_deg is not None:

@@ -92,7 +92,8 @@ def run(args: argparse.Namespace) -> int:
                 (rho_figure(rho.points, rho.rho_min_us, rho.rho_max_us,
                             theta_min_deg=THETA_MIN_DEG,
                             theta_max_deg=THETA_MAX_DEG[condition]),)),
-        Section("identification run", "", (run_figure(ident, "identification excitation"),)),
+        Section("identification run", "", (run_figure(ident, "identification excitation",
+                                                              show_reference=False),)),
         Section("controlled runs", table_html(
             ["reference", "gains", "alpha1; alpha2; ks; beta", "RMSE", "TEC", "AvStd OP"], rows),
             tuple(figures)),
