@@ -1,0 +1,236 @@
+"""The real-time runner: one planned run, sample by sample, on a clock, behind the safety layer.
+
+Every sample k is due at the absolute deadline ``t0 + k ts`` (200 Hz for controlled runs,
+50 Hz for identification and rho tests). At each tick the runner reads the goniometer, asks
+the :class:`~bridge.safety.SafetyMonitor` whether to stop, asks the run program (the same
+``nmes.protocols`` program the offline simulator executes) for its PW, delivers it through the
+:class:`~bridge.safety.GuardedStimulator` and hands the sample to the journal's chunk buffer
+(an in-memory append; SQLite is written by another thread). When a stop cause appears the PW
+goes to 0 in that same tick, then the stimulator's stop() is called.
+
+A tick whose work ends after the next deadline misses it; the runner then takes the sample
+whose slot it is in (skipping the ones it overran) rather than running behind.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from bridge.clock import Clock
+from bridge.drivers import Device
+from bridge.plan import RhoTestSequence, RunPlan, build_program
+from bridge.safety import (
+    GuardedStimulator,
+    LinkMonitor,
+    SafetyConfig,
+    SafetyMonitor,
+    StopCause,
+    StopSignal,
+)
+from nmes.protocols import ControlledRun, RunProgram, n_samples
+
+log = logging.getLogger(__name__)
+
+SampleHook = Callable[[float, float, float, float], None]
+"""Called after every delivered sample with (t_s, ref_deg, angle_deg, pw_us)."""
+
+
+class SampleSink(Protocol):
+    """Where the runner puts its samples (the journal's chunk buffer)."""
+
+    def add(self, t_s: float, ref_deg: float, angle_deg: float, pw_us: float,
+            extra: dict[str, float]) -> None:
+        """Append one sample (must not block)."""
+        ...
+
+
+@dataclass(frozen=True)
+class TimingStats:
+    """Real-time behaviour of one run.
+
+    Attributes
+    ----------
+    n_ticks : ticks executed.
+    tick_p50_ms, tick_p99_ms, tick_max_ms : compute time of a tick, from the goniometer read
+        to the sample handed to the journal (ms).
+    jitter_ms : 99th percentile of the wake-up lateness (tick start minus its deadline, ms).
+    late_p50_ms : median wake-up lateness (ms).
+    missed_deadlines : deadlines missed (a tick's work ended after the next deadline; every
+        overrun slot counts).
+    """
+
+    n_ticks: int
+    tick_p50_ms: float
+    tick_p99_ms: float
+    tick_max_ms: float
+    jitter_ms: float
+    late_p50_ms: float
+    missed_deadlines: int
+
+    @classmethod
+    def from_samples(cls, compute_s: list[float], late_s: list[float], missed: int,
+                     ) -> TimingStats:
+        """Statistics of per-tick compute times and lateness (both in s)."""
+        if not compute_s:
+            return cls(0, 0.0, 0.0, 0.0, 0.0, 0.0, missed)
+        c = np.asarray(compute_s) * 1e3
+        late = np.maximum(np.asarray(late_s) * 1e3, 0.0)
+        return cls(len(compute_s), float(np.percentile(c, 50)), float(np.percentile(c, 99)),
+                   float(c.max()), float(np.percentile(late, 99)), float(np.percentile(late, 50)),
+                   missed)
+
+    def report(self) -> dict[str, float | int]:
+        """The ``timing`` object of the finish report."""
+        return {"tick_p50_ms": self.tick_p50_ms, "tick_p99_ms": self.tick_p99_ms,
+                "jitter_ms": self.jitter_ms, "missed_deadlines": self.missed_deadlines}
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """How a run ended, as reported to the backend with ``finish``."""
+
+    run_id: int
+    status: str
+    stop_cause: str | None
+    stop_t_s: float | None
+    n_samples: int
+    timing: TimingStats
+    rho_result: dict[str, Any] | None = None
+    stop_latency_s: float | None = None
+    """For external stops: time from the request's arrival to PW 0 (s, real clock)."""
+
+    def as_dict(self) -> dict[str, Any]:
+        """Everything, for logs and benchmarks."""
+        return asdict(self)
+
+
+class Runner:
+    """Executes plans on a device, in real time on ``clock``.
+
+    Parameters
+    ----------
+    device : stimulator, goniometer, stop button.
+    clock : :class:`~bridge.clock.MonotonicClock` in service, a simulated clock in tests.
+    config : safety limits.
+    signal : external stop requests (browser stop, Ctrl-C); one is created if not given.
+    link : last contact with the backend; None for runs without a backend (link rule off).
+    on_sample : optional hook after every sample (live view, tests); it runs inside the tick.
+    """
+
+    def __init__(self, device: Device, clock: Clock, *, config: SafetyConfig | None = None,
+                 signal: StopSignal | None = None, link: LinkMonitor | None = None,
+                 on_sample: SampleHook | None = None) -> None:
+        self.device = device
+        self.clock = clock
+        self.config = config or SafetyConfig()
+        self.signal = signal or StopSignal()
+        self.link = link
+        self.on_sample = on_sample
+        self.stimulator = GuardedStimulator(device.stimulator)
+
+    def execute(self, plan: RunPlan, sink: SampleSink) -> RunOutcome:
+        """Run ``plan`` to its end or its first stop cause; samples go to ``sink``.
+
+        Never raises for a failing driver during the run: the run stops with cause
+        ``bridge_error`` (the exception is logged), stimulation off.
+        """
+        program = build_program(plan)
+        monitor = SafetyMonitor(
+            self.config, duration_s=plan.duration_s, stop_button=self.device.stop_button,
+            signal=self.signal, link=self.link, track=plan.kind == "controlled")
+        self.stimulator.arm(pw_upper_us=plan.pw_upper_us, current_ma=plan.current_ma,
+                            frequency_hz=plan.frequency_hz)
+        try:
+            return self._loop(plan, program, monitor, sink)
+        finally:
+            self.stimulator.stop()
+
+    def _loop(self, plan: RunPlan, program: RunProgram, monitor: SafetyMonitor,
+              sink: SampleSink) -> RunOutcome:
+        ts = program.ts_s
+        n = min(n_samples(program), round(plan.duration_s / ts))
+        rest = plan.resting_angle_deg
+        clock, stim, read = self.clock, self.stimulator, self.device.goniometer.read_angle_deg
+        extras = _extras_of(program)
+        is_done: Callable[[], bool] = (
+            (lambda: program.done) if isinstance(program, RhoTestSequence) else (lambda: False))
+        hook = self.on_sample
+        compute_s: list[float] = []
+        late_s: list[float] = []
+        missed_total = 0
+        n_recorded = 0
+        cause: StopCause | None = None
+        t = 0.0
+        t0 = clock.now()
+        k = 0
+        while k < n:
+            t = k * ts
+            deadline = t0 + t
+            clock.sleep_until(deadline)
+            woke = clock.now()
+            c0 = time.perf_counter()
+            ref = 0.0
+            try:
+                raw = read()
+                angle = None if raw is None else raw - rest
+                cause = monitor.check(t, angle)
+                if cause is None and angle is not None:  # check() rejects a missing angle
+                    ref = program.reference_deg(t)
+                    cause = monitor.check_tracking(t, ts, ref, angle)
+                if cause is not None or angle is None:
+                    cause = cause or StopCause.ANGLE_MISSING
+                    stim.set_pw_us(0.0)  # PW 0 in this very tick; stop() follows in execute
+                    if angle is not None and math.isfinite(angle):
+                        sink.add(t, ref, angle, 0.0, extras())
+                        n_recorded += 1
+                    break
+                pw = stim.set_pw_us(program.tick(t, angle))
+                sink.add(t, ref, angle, pw, extras())
+                n_recorded += 1
+                if hook is not None:
+                    hook(t, ref, angle, pw)
+            except Exception:
+                log.exception("run %s: error in tick at t=%.3f s", plan.run_id, t)
+                stim.set_pw_us(0.0)
+                cause = StopCause.BRIDGE_ERROR
+                break
+            compute_s.append(time.perf_counter() - c0)
+            late_s.append(woke - deadline)
+            if is_done():
+                break
+            end = clock.now()
+            slot = math.floor((end - t0) / ts + 1e-9)
+            missed = max(0, slot - k)
+            missed_total += missed
+            monitor.note_deadline(end, missed)
+            k = max(k + 1, slot)
+        latency = None
+        if cause in (StopCause.BROWSER_STOP, StopCause.BRIDGE_SHUTDOWN) and self.signal.received_at:
+            latency = time.monotonic() - self.signal.received_at
+        if cause is None and not (is_done() or not isinstance(program, RhoTestSequence)):
+            cause, t = StopCause.DURATION_LIMIT, n * ts  # the rho search did not fit the plan
+        timing = TimingStats.from_samples(compute_s, late_s, missed_total)
+        rho = program.result() if isinstance(program, RhoTestSequence) else None
+        if cause is not None:
+            log.warning("run %s stopped at t=%.3f s: %s", plan.run_id, t, cause.value)
+        return RunOutcome(
+            run_id=plan.run_id, status="stopped" if cause else "completed",
+            stop_cause=cause.value if cause else None, stop_t_s=t if cause else None,
+            n_samples=n_recorded, timing=timing, rho_result=rho, stop_latency_s=latency)
+
+
+def _extras_of(program: RunProgram) -> Callable[[], dict[str, float]]:
+    """Extra columns of a program's samples: u_us for RISE runs, step for rho tests."""
+    if isinstance(program, ControlledRun):
+        controller = program.controller
+        return lambda: {"u_us": controller.last_u_us}
+    if isinstance(program, RhoTestSequence):
+        return program.extras
+    return dict

@@ -1,0 +1,237 @@
+"""One test per safety rule (SPEC s. 8), on the simulated clock and the simulated knee.
+
+Each test provokes the cause at a known time and checks that the PW is 0 from the tick that
+sees it on (one control tick, 5 ms, at most after the cause) and that the cause is recorded.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from bridge.plan import RunPlan
+from bridge.safety import (
+    GuardedStimulator,
+    LinkMonitor,
+    PlanRefusedError,
+    SafetyConfig,
+    SafetyError,
+    StopCause,
+)
+from nmes.metrics import LOSS_DURATION_S, tec_s
+from tests.bridge.conftest import FaultyGoniometer, Rig, SlowGoniometer, controlled_plan
+
+TS = 0.005
+
+
+def assert_stopped(rig: Rig, outcome: object, cause: StopCause, cause_t_s: float) -> None:
+    """Stopped for ``cause`` within one tick of ``cause_t_s``; no PW > 0 from then on."""
+    assert outcome.status == "stopped"  # type: ignore[attr-defined]
+    assert outcome.stop_cause == cause.value  # type: ignore[attr-defined]
+    stop_t = outcome.stop_t_s  # type: ignore[attr-defined]
+    assert cause_t_s - 1e-9 <= stop_t <= cause_t_s + TS + 1e-9
+    assert all(pw == 0.0 for pw in rig.pw_commands_from(stop_t))
+    assert rig.last_positive_pw_time() < stop_t
+    assert rig.sim.knee.pw_us == 0.0 and rig.sim.stop_count >= 1
+    # the data recorded before the stop are kept
+    t = rig.samples()["t_s"]
+    assert t and t[-1] <= stop_t + 1e-9 and len(t) >= round(stop_t / TS)
+
+
+def test_pw_is_clamped_to_the_upper_bound(rig: Rig) -> None:
+    # a step to 40 deg with a low bound saturates the controller at the bound all along
+    outcome, _ = rig.run(controlled_plan(reference="step", pw_upper_us=150.0, pw0_us=140.0))
+    assert outcome.status == "completed"
+    pw = rig.samples()["pw_us"]
+    assert max(pw) == 150.0 and min(pw) >= 0.0
+    assert all(0.0 <= c <= 150.0 for _, c in rig.sim.commands or [])
+
+
+def test_guarded_stimulator_clamps_and_zeroes_bad_values(rig: Rig) -> None:
+    stim = GuardedStimulator(rig.sim)
+    assert stim.set_pw_us(100.0) == 0.0  # not armed: nothing is delivered
+    stim.arm(pw_upper_us=200.7, current_ma=80.0, frequency_hz=25.0)
+    assert [stim.set_pw_us(v) for v in (1e6, -5.0, math.nan, 120.0)] == [200.0, 0, 0, 120.0]
+
+
+@pytest.mark.parametrize("pw_upper", [400.5, 1000.0, 0.0, math.inf])
+def test_plan_above_the_stimulator_limit_is_refused(pw_upper: float) -> None:
+    with pytest.raises(PlanRefusedError, match="pw_upper_us"):
+        RunPlan.from_json(controlled_plan(pw_upper_us=pw_upper))
+
+
+def test_pw0_above_the_upper_bound_is_refused() -> None:
+    with pytest.raises(PlanRefusedError, match="pw0_us"):
+        RunPlan.from_json(controlled_plan(pw0_us=260.0, pw_upper_us=250.0))
+
+
+def test_unconfirmed_plan_is_refused() -> None:
+    with pytest.raises(PlanRefusedError, match="confirmed"):
+        RunPlan.from_json(controlled_plan(confirmed=False))
+    assert RunPlan.from_json(controlled_plan(confirmed=True)).run_id == 1
+
+
+@pytest.mark.parametrize("field_name, value", [("current_ma", 200.0), ("frequency_hz", 0.0)])
+def test_plan_with_unsafe_current_or_frequency_is_refused(field_name: str, value: float) -> None:
+    with pytest.raises(PlanRefusedError, match=field_name):
+        RunPlan.from_json(controlled_plan(**{field_name: value}))
+
+
+def test_current_and_frequency_are_fixed_during_a_run(rig: Rig) -> None:
+    refused: list[str] = []
+
+    def try_change(t_s: float, ref: float, angle: float, pw: float) -> None:
+        assert rig.runner is not None
+        if abs(t_s - 1.0) < 1e-9:
+            for change in (rig.runner.stimulator.set_current_ma,
+                           rig.runner.stimulator.set_frequency_hz):
+                try:
+                    change(50.0)
+                except SafetyError as exc:
+                    refused.append(str(exc))
+
+    outcome, _ = rig.run(controlled_plan(duration_s=2.0, current_ma=90.0), on_sample=try_change)
+    assert len(refused) == 2 and outcome.status == "completed"
+    assert rig.sim.current_ma == 90.0 and rig.sim.frequency_hz == 25.0
+
+
+def test_patient_button(rig: Rig) -> None:
+    def press(t_s: float, *_: float) -> None:
+        if t_s >= 2.0:
+            rig.button.press()
+
+    outcome, _ = rig.run(controlled_plan(), on_sample=press)
+    assert_stopped(rig, outcome, StopCause.PATIENT_BUTTON, 2.0)
+
+
+def test_browser_stop(rig: Rig) -> None:
+    # the command poller calls signal.request from its thread; here the hook does, at t = 3 s
+    def browser(t_s: float, *_: float) -> None:
+        if t_s >= 3.0:
+            rig.signal.request(StopCause.BROWSER_STOP)
+
+    outcome, _ = rig.run(controlled_plan(), on_sample=browser)
+    assert_stopped(rig, outcome, StopCause.BROWSER_STOP, 3.0)
+    assert outcome.stop_latency_s is not None and outcome.stop_latency_s >= 0
+
+
+@pytest.mark.parametrize("missing", [None, math.nan, math.inf])
+def test_angle_missing(rig: Rig, missing: float | None) -> None:
+    rig.goniometer = FaultyGoniometer(rig.sim, rig.clock, 1.5, lambda _a: missing)
+    outcome, _ = rig.run(controlled_plan())
+    assert_stopped(rig, outcome, StopCause.ANGLE_MISSING, 1.5)
+
+
+def test_angle_frozen(rig: Rig) -> None:
+    config = SafetyConfig(link_lost_s=None, frozen_s=0.5)
+    rig.goniometer = FaultyGoniometer(rig.sim, rig.clock, 1.5, lambda _a: 12.5)
+    outcome, _ = rig.run(controlled_plan(), config=config)
+    assert_stopped(rig, outcome, StopCause.ANGLE_FROZEN, 1.5 + 0.5)
+
+
+def test_a_noisy_angle_is_not_frozen(rig: Rig) -> None:
+    outcome, _ = rig.run(controlled_plan(duration_s=3.0),
+                         config=SafetyConfig(link_lost_s=None, frozen_s=0.05))
+    assert outcome.status == "completed"
+
+
+@pytest.mark.parametrize("offset_deg", [120.0, -80.0])
+def test_angle_out_of_range(rig: Rig, offset_deg: float) -> None:
+    rig.goniometer = FaultyGoniometer(rig.sim, rig.clock, 2.5, lambda a: a + offset_deg)
+    outcome, _ = rig.run(controlled_plan())
+    assert_stopped(rig, outcome, StopCause.ANGLE_OUT_OF_RANGE, 2.5)
+
+
+def test_safe_range_is_configurable(rig: Rig) -> None:
+    config = SafetyConfig(link_lost_s=None, safe_angle_min_deg=-5.0, safe_angle_max_deg=20.0)
+    outcome, _ = rig.run(controlled_plan(), config=config)  # the sine goes up to 40 deg
+    assert outcome.stop_cause == "angle_out_of_range"
+    angles, pw = rig.samples()["angle_deg"], rig.samples()["pw_us"]
+    # the reading that stopped the run is kept (with PW 0), every earlier one was in range
+    assert max(angles[:-1]) <= 20.0 < angles[-1] and pw[-1] == 0.0
+
+
+def test_repeated_missed_deadlines(rig: Rig) -> None:
+    # from t = 1 s every goniometer read takes 7 ms: each 5 ms tick overruns its deadline
+    config = SafetyConfig(link_lost_s=None, max_missed_deadlines=4, deadline_window_s=1.0)
+    rig.goniometer = SlowGoniometer(rig.sim, rig.clock, 1.0, 0.007)
+    outcome, _ = rig.run(controlled_plan(), config=config)
+    assert outcome.stop_cause == "deadline_missed"
+    # the tick right after the 4th miss stops: its sample is the last, with PW 0, and nothing
+    # is stimulated after it (overrunning ticks may skip a slot, each skipped slot is a miss)
+    assert outcome.timing.missed_deadlines == 4
+    samples = rig.samples()
+    assert outcome.stop_t_s == samples["t_s"][-1] and samples["pw_us"][-1] == 0.0
+    assert 1.0 < outcome.stop_t_s <= 1.0 + 4 * TS + 1e-9  # type: ignore[operator]
+    assert rig.sim.commands is not None
+    last_tick_cmds = [pw for _, pw in rig.sim.commands[-2:]]
+    assert last_tick_cmds == [0.0, 0.0] and rig.sim.knee.pw_us == 0.0
+
+
+def test_isolated_missed_deadlines_do_not_stop(rig: Rig) -> None:
+    late = {0.5, 2.0, 3.5}
+
+    def stall(t_s: float, *_: float) -> None:
+        if any(abs(t_s - x) < 1e-9 for x in late):
+            rig.clock.advance(0.006)  # isolated overruns, 1.5 s apart
+
+    outcome, _ = rig.run(controlled_plan(duration_s=4.0),
+                         config=SafetyConfig(link_lost_s=None, max_missed_deadlines=2),
+                         on_sample=stall)
+    assert outcome.status == "completed" and outcome.timing.missed_deadlines == 3
+
+
+def test_link_lost(rig: Rig) -> None:
+    config = SafetyConfig(link_lost_s=1.5)
+    link = LinkMonitor(rig.clock.now)
+
+    def contact(t_s: float, *_: float) -> None:
+        if t_s < 2.0 and round(t_s / TS) % 40 == 0:  # an ack every 0.2 s, until t = 2 s
+            link.touch()
+
+    outcome, _ = rig.run(controlled_plan(), config=config, link=link, on_sample=contact)
+    last_contact = 1.8
+    assert_stopped(rig, outcome, StopCause.LINK_LOST, last_contact + 1.5)
+
+
+def test_controlled_run_never_lasts_longer_than_planned(rig: Rig) -> None:
+    outcome, _ = rig.run(controlled_plan(duration_s=2.0))
+    t = rig.samples()["t_s"]
+    assert outcome.status == "completed" and outcome.n_samples == len(t) == 400
+    assert t[-1] < 2.0 and rig.last_positive_pw_time() < 2.0 and rig.sim.knee.pw_us == 0.0
+
+
+def test_rho_search_is_cut_at_the_planned_duration(rig: Rig) -> None:
+    plan = controlled_plan(kind="rho_test", mode="auto", reference=None, gains=None,
+                           pw0_us=None, ts_s=0.02, duration_s=10.0, rest_s=2.0,
+                           pw_upper_us=400.0)
+    outcome, _ = rig.run(plan)
+    assert outcome.stop_cause == "duration_limit" and outcome.stop_t_s == pytest.approx(10.0)
+    assert rig.samples()["t_s"][-1] < 10.0 and rig.last_positive_pw_time() < 10.0
+    # step 1 (0-4 s), rest (4-6 s), step 2 cut at 10 s: only the complete step is a result
+    samples = rig.samples()
+    assert any(pw > 0 for t, pw in zip(samples["t_s"], samples["pw_us"], strict=True) if t > 6)
+    assert outcome.rho_result is not None and len(outcome.rho_result["steps"]) == 1
+
+
+def test_tracking_lost_ends_the_run_after_5_s(rig: Rig) -> None:
+    # from t = 4 s at the latest (the sensor then reads 40 deg low, the bound keeps the leg
+    # below ~40 deg) the error stays outside the band; the run must end exactly where the
+    # offline TEC rule of nmes.metrics says tracking was lost, plus 5 s
+    config = SafetyConfig(link_lost_s=None, stop_on_tracking_loss=True, safe_angle_min_deg=-60)
+    rig.goniometer = FaultyGoniometer(rig.sim, rig.clock, 4.0, lambda a: a - 40.0)
+    outcome, _ = rig.run(controlled_plan(duration_s=20.0, pw_upper_us=150.0), config=config)
+    samples = rig.samples()
+    errors = [abs(r - a) for r, a in zip(samples["ref_deg"], samples["angle_deg"], strict=True)]
+    assert min(errors[:800]) <= 5.0  # the leg tracked before the fault
+    tec = tec_s(samples["t_s"], samples["ref_deg"], samples["angle_deg"])
+    assert tec is not None and tec <= 4.0
+    assert_stopped(rig, outcome, StopCause.TRACKING_LOST, tec + LOSS_DURATION_S - TS)
+
+
+def test_tracking_rule_is_off_by_default(rig: Rig) -> None:
+    config = SafetyConfig(link_lost_s=None, safe_angle_min_deg=-60)
+    rig.goniometer = FaultyGoniometer(rig.sim, rig.clock, 4.0, lambda a: a - 40.0)
+    outcome, _ = rig.run(controlled_plan(duration_s=12.0, pw_upper_us=150.0), config=config)
+    assert outcome.status == "completed"
