@@ -266,7 +266,7 @@ def _tanh_f32(x: Any) -> Any:  # pragma: no cover - compiled
 @numba.njit(parallel=True, fastmath=_FASTMATH, error_model="numpy", cache=True)
 def _fast_kernel(  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
     gains, ref_rad, pw0_us, pw_upper_us, ts_s, tau_s, ratio, pw_lags,
-    w1t, b1, w2, b2, x_mean, x_inv_std, y_mean, y_std, residual, diverged_deg,
+    w1t, b1, w2, b2, x_mean, x_inv_std, y_mean, y_std, residual, exact_tanh, diverged_deg,
     angle_out, pw_out,
 ):
     n_rows = gains.shape[0]
@@ -274,9 +274,9 @@ def _fast_kernel(  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
     n_in, hidden = w1t.shape
     for row in numba.prange(n_rows):
         a1, a2, ks, beta = gains[row, 0], gains[row, 1], gains[row, 2], gains[row, 3]
-        x = np.zeros(n_in, dtype=np.float32)
-        z = np.empty(n_in, dtype=np.float32)
-        pre = np.empty(hidden, dtype=np.float32)
+        x = np.zeros(n_in, dtype=w1t.dtype)
+        z = np.empty(n_in, dtype=w1t.dtype)
+        pre = np.empty(hidden, dtype=w1t.dtype)
         theta = 0.0
         e1_prev = 0.0
         d_prev = 0.0
@@ -294,9 +294,13 @@ def _fast_kernel(  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
                     zi = z[i]
                     for h in range(hidden):
                         pre[h] += w1t[i, h] * zi
-                acc = np.float32(0.0)
-                for h in range(hidden):
-                    acc += w2[h] * _tanh_f32(pre[h])
+                acc = 0.0
+                if exact_tanh:
+                    for h in range(hidden):
+                        acc += w2[h] * math.tanh(pre[h])
+                else:
+                    for h in range(hidden):
+                        acc += w2[h] * _tanh_f32(pre[h])
                 theta = (float(acc) + b2) * y_std + y_mean
                 if residual:
                     theta += float(x[pw_lags])
@@ -325,29 +329,58 @@ def _fast_kernel(  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
                 x[pw_lags] = theta
 
 
-@dataclass(frozen=True)
-class _Float32Model:
-    """A NarxMlp's arrays laid out for the kernel (weights float32, output scaling float64)."""
+FAST_MODEL_TOL_DEG = 1e-3
+"""Largest one-step error (deg) of the float32 model the fast path accepts; else float64."""
 
-    w1t: npt.NDArray[np.float32]
-    b1: npt.NDArray[np.float32]
-    w2: npt.NDArray[np.float32]
+
+@dataclass(frozen=True)
+class _KernelModel:
+    """A NarxMlp's arrays laid out for the kernel (weights float32 or float64)."""
+
+    w1t: npt.NDArray[np.floating[Any]]
+    b1: npt.NDArray[np.floating[Any]]
+    w2: npt.NDArray[np.floating[Any]]
     b2: float
-    x_mean: npt.NDArray[np.float32]
-    x_inv_std: npt.NDArray[np.float32]
+    x_mean: npt.NDArray[np.floating[Any]]
+    x_inv_std: npt.NDArray[np.floating[Any]]
     y_mean: float
     y_std: float
     residual: bool
+    exact_tanh: bool
 
 
-def _float32_model(model: NarxMlp) -> _Float32Model:
-    f32 = np.float32
-    return _Float32Model(
-        w1t=np.ascontiguousarray(model.w1.T, dtype=f32), b1=model.b1.astype(f32),
-        w2=model.w2.astype(f32), b2=float(model.b2), x_mean=model.x_mean.astype(f32),
-        x_inv_std=(1.0 / model.x_std).astype(f32), y_mean=float(model.y_mean),
+def _kernel_model(model: NarxMlp, dtype: type[np.floating[Any]]) -> _KernelModel:
+    return _KernelModel(
+        w1t=np.ascontiguousarray(model.w1.T, dtype=dtype), b1=model.b1.astype(dtype),
+        w2=model.w2.astype(dtype), b2=float(model.b2), x_mean=model.x_mean.astype(dtype),
+        x_inv_std=(1.0 / model.x_std).astype(dtype), y_mean=float(model.y_mean),
         y_std=float(model.y_std), residual=bool(model.residual),
+        exact_tanh=dtype is np.float64,
     )
+
+
+def float32_error_deg(model: NarxMlp, n_probe: int = 256) -> float:
+    """Largest one-step prediction error (deg) of the model evaluated in float32.
+
+    Probed on regressors drawn around the training data (mean +- 2 std). A network whose
+    output is a large sum of cancelling terms (e.g. a least-squares fit of many tanh units)
+    loses its accuracy in float32; the fast path then steps it in float64.
+    """
+    rng = np.random.default_rng(0)
+    x = model.x_mean + model.x_std * rng.uniform(-2.0, 2.0, (n_probe, model.n_inputs))
+    f32 = np.float32
+    z = ((x.astype(f32) - model.x_mean.astype(f32)) * (1.0 / model.x_std).astype(f32))
+    h = np.tanh(z @ model.w1.T.astype(f32) + model.b1.astype(f32))
+    # float32 tanh of numpy and the kernel's rational tanh differ by ~3e-7: allow for it
+    h = h + f32(3e-7) * np.sign(model.w2).astype(f32)
+    y = (h @ model.w2.astype(f32)).astype(np.float64)
+    exact = np.tanh(((x - model.x_mean) / model.x_std) @ model.w1.T + model.b1) @ model.w2
+    return float(np.max(np.abs(y - exact)) * abs(model.y_std))
+
+
+def fast_precision(model: NarxMlp) -> str:
+    """"float32" if the fast path may step ``model`` in float32, else "float64"."""
+    return "float32" if float32_error_deg(model) <= FAST_MODEL_TOL_DEG else "float64"
 
 
 def _simulate_fast(
@@ -355,12 +388,13 @@ def _simulate_fast(
     ts_s: float, tau_s: float, ratio: int,
 ) -> tuple[FloatArray, FloatArray]:
     b, n = gains.shape[0], ref_deg.size
-    fm = _float32_model(model)
+    fm = _kernel_model(model, np.float32 if fast_precision(model) == "float32" else np.float64)
     angle = np.empty((b, n))
     pw = np.empty((b, n))
     _fast_kernel(np.ascontiguousarray(gains), np.deg2rad(ref_deg), pw0_us, pw_upper_us, ts_s,
                  tau_s, ratio, model.pw_lags, fm.w1t, fm.b1, fm.w2, fm.b2, fm.x_mean,
-                 fm.x_inv_std, fm.y_mean, fm.y_std, fm.residual, DIVERGED_DEG, angle, pw)
+                 fm.x_inv_std, fm.y_mean, fm.y_std, fm.residual, fm.exact_tanh, DIVERGED_DEG,
+                 angle, pw)
     return angle, pw
 
 

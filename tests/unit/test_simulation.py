@@ -12,9 +12,12 @@ from nmes.metrics import rmse_deg, tec_s
 from nmes.narx import NarxMlp
 from nmes.simulation import (
     FAST_COST_RTOL,
+    FAST_MODEL_TOL_DEG,
     NON_TRACKING_COST,
     UNSTABLE_COST,
     closed_loop_cost,
+    fast_precision,
+    float32_error_deg,
     model_ratio,
     reference_trajectory,
     result_cost,
@@ -27,7 +30,7 @@ EMPIRICAL_GAINS = np.array([[1, 2, 30, 5], [0.5, 1, 30, 1.5], [0.8, 1.2, 20.5, 2
 PW0_US, PW_UPPER_US = 120.0, 300.0
 
 
-def first_order_model(hidden: int = 30, seed: int = 0, *, pw_lags: int = 1, angle_lags: int = 1,
+def first_order_model(hidden: int = 12, seed: int = 0, *, pw_lags: int = 1, angle_lags: int = 1,
                       residual: bool = False) -> NarxMlp:
     """A NarxMlp fitted by least squares (random tanh features) to a first-order knee.
 
@@ -112,6 +115,7 @@ def test_batched_rows_equal_single_row_runs(model: NarxMlp, fast: bool) -> None:
 
 @pytest.mark.parametrize("reference", ["sine", "step"])
 def test_fast_path_costs_within_tolerance_of_reference(model: NarxMlp, reference: str) -> None:
+    assert fast_precision(model) == "float32"
     ref = simulate_closed_loop(model, EMPIRICAL_GAINS, reference, pw0_us=PW0_US,
                                pw_upper_us=PW_UPPER_US)
     fast = simulate_closed_loop(model, EMPIRICAL_GAINS, reference, pw0_us=PW0_US,
@@ -123,6 +127,19 @@ def test_fast_path_costs_within_tolerance_of_reference(model: NarxMlp, reference
     assert np.all(rel <= FAST_COST_RTOL)
     # the fast path is an approximation, not a copy of the reference path
     assert fast.pw_us.shape == ref.pw_us.shape
+
+
+def test_ill_conditioned_model_runs_the_fast_path_in_float64() -> None:
+    # 100 least-squares tanh features: large cancelling output weights, float32 loses ~0.01 deg
+    model = first_order_model(hidden=100)
+    assert float32_error_deg(model) > FAST_MODEL_TOL_DEG
+    assert fast_precision(model) == "float64"
+    ref = simulate_closed_loop(model, EMPIRICAL_GAINS, "sine", pw0_us=PW0_US,
+                               pw_upper_us=PW_UPPER_US, duration_s=10.0)
+    fast = simulate_closed_loop(model, EMPIRICAL_GAINS, "sine", pw0_us=PW0_US,
+                                pw_upper_us=PW_UPPER_US, duration_s=10.0, fast=True)
+    c_ref, c_fast = result_cost(ref, 2.5).cost, result_cost(fast, 2.5).cost
+    assert np.all(np.abs(c_fast - c_ref) <= 1e-6 * c_ref)
 
 
 @pytest.mark.parametrize("fast", [False, True])

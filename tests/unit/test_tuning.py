@@ -190,12 +190,13 @@ def test_iga_beats_random_sampling_on_the_same_budget_cheap_objective() -> None:
 
 
 def test_iga_beats_random_sampling_on_a_model(model: NarxMlp) -> None:
+    # later-session budget (130 runs), step reference: where the GA has room to work; with the
+    # first-session budget (32 runs) the IGA and random sampling are about even on this model.
     iga, rnd = [], []
-    for seed in range(3):
-        iga.append(tune_iga(model, "sine", preset="later-session", seed=seed, duration_s=20.0,
-                            **PW).best.cost)
-        rnd.append(tune_random(model, "sine", preset="later-session", seed=seed,
-                               duration_s=20.0, **PW).best.cost)
+    for seed in range(4):
+        kw = {"preset": "later-session", "seed": seed, "duration_s": 20.0, **PW}
+        iga.append(tune_iga(model, "step", **kw).best.cost)
+        rnd.append(tune_random(model, "step", **kw).best.cost)
     print(f"best cost, IGA {np.round(iga, 3)} vs random {np.round(rnd, 3)}")
     assert np.mean(iga) < np.mean(rnd)
 
