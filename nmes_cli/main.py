@@ -15,6 +15,7 @@ from collections.abc import Sequence
 COMMAND_MODULES = [
     "nmes_cli.metrics_cmd",
     "nmes_cli.bench_cmd",
+    "nmes_cli.tune_cmd",
     "nmes_cli.demo_cmd",
 ]
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -30,6 +31,7 @@ from nmes.tuning import (
     tune_iga,
     tune_random,
 )
+from nmes_cli.main import main
 from tests.unit.test_simulation import first_order_model
 
 PW = {"pw0_us": 120.0, "pw_upper_us": 300.0}
@@ -270,3 +272,40 @@ def test_unknown_preset_is_rejected(model: NarxMlp) -> None:
         tune_iga(model, "sine", preset="weekly", **PW)
     with pytest.raises(ValueError, match="population >= 2"):
         IgaSettings(population=1, mutation_rate=0.5, generations=3)
+
+
+def _model_file(tmp_path: Path, narx: NarxMlp) -> Path:
+    from nmes.identification import PAPER, TrainedModel
+
+    path = tmp_path / "model.nmes"
+    path.write_bytes(TrainedModel(narx, PAPER, 0, ["test"], 0.0).to_bytes())
+    return path
+
+
+def test_cli_prints_ranked_gains(tmp_path: Path, model: NarxMlp,
+                                 capsys: pytest.CaptureFixture[str]) -> None:
+    path = _model_file(tmp_path, model)
+    code = main(["tune", str(path), "--reference", "step", "--condition", "sci",
+                 "--rho-min", "120", "--pw-upper", "300", "--seed", "3"])
+    assert code == 0
+    out = json.loads(capsys.readouterr().out)
+    costs = [c["cost"] for c in out["candidates"]]
+    assert len(costs) == 6 and costs == sorted(costs)
+    assert out["condition"] == "sci" and out["evaluations"] == 32
+    # the CLI gives what the API gives for the same seed
+    api = tune_iga(model, "step", "sci", seed=3, **PW)
+    assert out["candidates"][0]["gains"] == api.to_dict()["candidates"][0]["gains"]
+
+
+def test_cli_cmaes_and_errors(tmp_path: Path, model: NarxMlp,
+                              capsys: pytest.CaptureFixture[str]) -> None:
+    path = _model_file(tmp_path, model)
+    args = ["tune", str(path), "--reference", "sine", "--rho-min", "120", "--pw-upper", "300"]
+    assert main([*args, "--optimizer", "cmaes", "--budget", "10"]) == 0
+    assert json.loads(capsys.readouterr().out)["evaluations"] == 10
+    bad = tmp_path / "bad.nmes"
+    bad.write_bytes(b"not a model")
+    assert main(["tune", str(bad), *args[2:]]) == 2
+    assert "cannot read the model" in capsys.readouterr().err
+    assert main([*args[:4], "--rho-min", "350", "--pw-upper", "300"]) == 2
+    assert "pw0_us" in capsys.readouterr().err
