@@ -120,6 +120,12 @@ class Journal:
                     "VALUES (?, ?, ?, ?, ?, ?)",
                     (run_id, seq, len(t), t[0], t[-1], json.dumps(body, separators=(",", ":"))))
 
+    def discard_run(self, run_id: int) -> None:
+        """Forget a run that never started (it has no chunk; the backend gives it back)."""
+        with self._lock:
+            if not self._db.execute("SELECT 1 FROM chunks WHERE run_id=?", (run_id,)).fetchone():
+                self._db.execute("DELETE FROM runs WHERE run_id=? AND state='running'", (run_id,))
+
     def finish_run(self, run_id: int, report: dict[str, Any]) -> None:
         """Close a run with its finish report (to be delivered after its chunks)."""
         self._write("UPDATE runs SET state='finished', finish=?, finish_state='pending' "
@@ -168,6 +174,11 @@ class Journal:
         """Set a chunk's delivery state (``sent`` or ``rejected`` with the reason)."""
         self._write("UPDATE chunks SET state=?, error=? WHERE run_id=? AND seq=?",
                     (state, error, run_id, seq))
+
+    def replace_finish(self, run_id: int, report: dict[str, Any]) -> None:
+        """Replace a finish report not yet delivered (e.g. a cause the backend does not know)."""
+        self._write("UPDATE runs SET finish=? WHERE run_id=? AND finish_state='pending'",
+                    (json.dumps(report), run_id))
 
     def mark_finish(self, run_id: int, state: str, error: str | None = None) -> None:
         """Set a finish report's delivery state."""

@@ -40,6 +40,13 @@ class StopCause(StrEnum):
     BRIDGE_ERROR = "bridge_error"
     BRIDGE_RESTART = "bridge_restart"
     BRIDGE_SHUTDOWN = "bridge_shutdown"
+    PLAN_REFUSED = "plan_refused"
+
+
+BACKEND_CAUSES = frozenset({
+    "patient_button", "browser_stop", "angle_missing", "angle_frozen", "angle_out_of_range",
+    "deadline_missed", "link_lost", "tracking_lost", "duration_limit", "bridge_error"})
+"""Causes the device API documents; the bridge's own extra ones fall back to bridge_error."""
 
 
 class SafetyError(RuntimeError):

@@ -14,9 +14,11 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
+from typing import Any
 
 from bridge.client import ApiResponse, DeliveryApi, LinkError
 from bridge.journal import Journal
+from bridge.safety import BACKEND_CAUSES
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +51,7 @@ class Uploader:
         self.max_delay_s = max_delay_s
         self.idle_s = idle_s
         self.delays_s: list[float] = []
+        self.compat_causes = True
         self._attempt = 0
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -89,6 +92,8 @@ class Uploader:
             except Exception:  # never let the thread die: log and back off
                 log.exception("uploader error")
                 outcome = "retry"
+            if outcome == "retry_now":
+                continue
             if outcome == "idle":
                 self._wake.wait(self.idle_s)
                 self._wake.clear()
@@ -108,11 +113,29 @@ class Uploader:
                 f"chunk {chunk.run_id}/{chunk.seq}")
         finish = self.journal.next_finish()
         if finish is not None:
+            cause = finish.report.get("stop_cause")
+            if cause is not None and cause not in BACKEND_CAUSES and self.compat_causes:
+                return self._send_finish_compat(finish.run_id, finish.report)
             return self._settle(
                 lambda: self.api.finish(finish.run_id, finish.report),
                 lambda state, err: self.journal.mark_finish(finish.run_id, state, err),
                 f"finish {finish.run_id}")
         return "idle"
+
+    def _send_finish_compat(self, run_id: int, report: dict[str, Any]) -> str:
+        """Send a finish with one of the bridge's own causes; if the backend rejects that
+        cause (422), keep the report but send ``bridge_error`` instead."""
+        try:
+            resp = self.api.finish(run_id, report)
+        except LinkError:
+            return "retry"
+        if resp.status == 422:
+            log.warning("run %s: backend does not know stop cause %r; sending bridge_error",
+                        run_id, report["stop_cause"])
+            self.journal.replace_finish(run_id, {**report, "stop_cause": "bridge_error"})
+            return "retry_now"
+        return self._settle(lambda: resp, lambda state, err: self.journal.mark_finish(
+            run_id, state, err), f"finish {run_id}")
 
     def _settle(self, send: Callable[[], ApiResponse], mark: Callable[[str, str | None], None],
                 what: str) -> str:

@@ -18,6 +18,7 @@ from bridge.runner import Runner, RunOutcome, SampleHook
 from bridge.safety import LinkMonitor, SafetyConfig, StopSignal
 from nmes.plant import VirtualKnee
 
+REPO_ROOT = Path(__file__).resolve().parents[2]
 OFFLINE = SafetyConfig(link_lost_s=None)
 
 
