@@ -1,0 +1,160 @@
+"""The FastAPI application factory and its error handlers."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
+from fastapi.responses import JSONResponse
+from sqlalchemy.exc import DataError, IntegrityError
+
+from backend import audit
+from backend.db import make_engine, make_sessionmaker
+from backend.errors import DomainError
+from backend.live import make_hub
+from backend.routers import admin, auth, device, exchange, health, modeling, patients, runs
+from backend.routers import sessions as sessions_router
+from backend.schemas import Problem
+from backend.settings import Settings
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+MAX_BODY_BYTES = 2 * 1024 * 1024
+MAX_IMPORT_BYTES = 32 * 1024 * 1024
+
+
+class BodyLimit:
+    """Reject bodies above a size with 413, before they are parsed (pure ASGI)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        limit = MAX_IMPORT_BYTES if scope["path"].endswith("/import") else MAX_BODY_BYTES
+        headers = dict(scope.get("headers") or [])
+        declared = headers.get(b"content-length")
+        if declared is not None and (not declared.isdigit() or int(declared) > limit):
+            await _too_large(send, limit)
+            return
+        received = 0
+
+        async def counting_receive() -> Message:
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > limit:
+                    raise _BodyTooLargeError
+            return message
+
+        try:
+            await self.app(scope, counting_receive, send)
+        except _BodyTooLargeError:
+            await _too_large(send, limit)
+
+
+class _BodyTooLargeError(Exception):
+    pass
+
+
+async def _too_large(send: Send, limit: int) -> None:
+    response = JSONResponse({"detail": f"request body larger than {limit} bytes"},
+                            status_code=413)
+    await send({"type": "http.response.start", "status": 413,
+                "headers": [(k.encode(), v.encode()) for k, v in response.headers.items()]})
+    await send({"type": "http.response.body", "body": response.body})
+
+
+def _domain_error(_: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, DomainError)
+    return JSONResponse({"detail": exc.detail, **exc.extra}, status_code=exc.status_code)
+
+
+def _integrity_error(_: Request, exc: Exception) -> JSONResponse:
+    reason = str(getattr(exc, "orig", exc)).splitlines()[0][:300]
+    return JSONResponse({"detail": f"conflicts with stored data: {reason}"}, status_code=409)
+
+
+def _data_error(_: Request, exc: Exception) -> JSONResponse:
+    reason = str(getattr(exc, "orig", exc)).splitlines()[0][:300]
+    return JSONResponse({"detail": f"value not accepted by the database: {reason}"},
+                        status_code=422)
+
+
+def _validation_error(_: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    # the default handler echoes the input, which may hold NaN (not JSON): report loc + msg
+    errors = [{"loc": [p if isinstance(p, int) else str(p) for p in e.get("loc", ())],
+               "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))}
+              for e in exc.errors()]
+    detail = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in errors)
+    return JSONResponse({"detail": detail or "invalid request", "errors": errors},
+                        status_code=422)
+
+
+def _openapi(app: FastAPI) -> Callable[[], dict[str, Any]]:
+    """The schema with every 422 answer documented as :class:`Problem`."""
+
+    def build() -> dict[str, Any]:
+        if app.openapi_schema:
+            return app.openapi_schema
+        schema = get_openapi(title=app.title, version=app.version,
+                             description=app.description, routes=app.routes)
+        components = schema.setdefault("components", {}).setdefault("schemas", {})
+        components["Problem"] = Problem.model_json_schema(ref_template="#/components/schemas/"
+                                                          "{model}")
+        for name, sub in components["Problem"].pop("$defs", {}).items():
+            components.setdefault(name, sub)
+        problem = {"description": "Invalid input", "content": {"application/json": {
+            "schema": {"$ref": "#/components/schemas/Problem"}}}}
+        for operations in schema.get("paths", {}).values():
+            for op in operations.values():
+                op.setdefault("responses", {})["422"] = problem
+        components.pop("HTTPValidationError", None)
+        components.pop("ValidationError", None)
+        app.openapi_schema = schema
+        return schema
+
+    return build
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the app: engine, sessions (with the audit hook), live hub, routes."""
+    settings = settings or Settings()
+    engine = make_engine(settings.database_url)
+    factory = make_sessionmaker(engine)
+    audit.install(factory)
+    hub = make_hub(settings.redis_url)
+
+    @asynccontextmanager
+    async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+        yield
+        hub.close()
+        engine.dispose()
+
+    app = FastAPI(title="NMES-RISE clinical platform", version="0.1.0", lifespan=lifespan,
+                  description="Closed-loop NMES knee rehabilitation with a tuned RISE "
+                              "controller: clinic API and device API (docs/device-api.md).")
+    app.state.settings, app.state.engine, app.state.sessionmaker = settings, engine, factory
+    app.state.live = hub
+    for module in (health, auth, admin, patients, sessions_router, runs, modeling, device,
+                   exchange):
+        app.include_router(module.router)
+    app.add_exception_handler(DomainError, _domain_error)
+    app.add_exception_handler(IntegrityError, _integrity_error)
+    app.add_exception_handler(DataError, _data_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.openapi = _openapi(app)  # type: ignore[method-assign]
+    app.add_middleware(BodyLimit)
+    return app

@@ -1,0 +1,176 @@
+"""One authorization path for every route, browser or device.
+
+:func:`get_principal` resolves who is calling: a browser user by the HttpOnly session cookie
+(unsafe methods also need the double-submit CSRF token), a device by ``Authorization: Bearer``,
+or nobody. :func:`authorize` is the single permission check; every route calls it, through
+:func:`require` (role level, before the body is read) and the resource loaders of
+:mod:`backend.deps` (clinic or device scope).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import secrets
+from collections.abc import Callable
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Annotated
+
+from fastapi import Depends, Request
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from backend.audit import Actor
+from backend.dbdeps import DbSession
+from backend.errors import ForbiddenError, UnauthenticatedError
+from backend.models import Device, User, WebSession, utcnow
+
+SESSION_COOKIE = "nmes_session"
+CSRF_COOKIE = "nmes_csrf"
+CSRF_HEADER = "X-CSRF-Token"
+DEVICE_TOKEN_PREFIX = "nmesd_"
+SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+
+
+def token_digest(token: str) -> str:
+    """SHA-256 (hex) under which a session or device token is stored."""
+    return hashlib.sha256(token.encode("utf-8")).hexdigest()
+
+
+def new_token(prefix: str = "") -> str:
+    """A fresh random token (256 bits)."""
+    return prefix + secrets.token_urlsafe(32)
+
+
+@dataclass(frozen=True)
+class Principal:
+    """The caller: a user, a device or anonymous; ``ip`` is the client address."""
+
+    user: User | None = None
+    device: Device | None = None
+    ip: str = ""
+
+    @property
+    def kind(self) -> str:
+        """``user``, ``device`` or ``anonymous``."""
+        return "user" if self.user else "device" if self.device else "anonymous"
+
+    @property
+    def is_admin(self) -> bool:
+        """Whether the caller is a user with role admin."""
+        return self.user is not None and self.user.role == "admin"
+
+    def actor(self) -> Actor:
+        """The audit log's view of the caller."""
+        if self.user:
+            return Actor("user", self.user.id, self.user.username, self.ip)
+        if self.device:
+            return Actor("device", self.device.id, self.device.name, self.ip)
+        return Actor("anonymous", None, "", self.ip)
+
+
+def client_ip(request: Request) -> str:
+    """The client address (proxies are not trusted: no X-Forwarded-For)."""
+    return request.client.host if request.client else ""
+
+
+def _device_from_bearer(db: Session, header: str) -> Device:
+    scheme, _, token = header.partition(" ")
+    if scheme.lower() != "bearer" or not token.strip():
+        raise UnauthenticatedError("Authorization header must be 'Bearer <device token>'")
+    device = db.scalar(select(Device).where(Device.token_hash == token_digest(token.strip())))
+    if device is None or device.revoked_at is not None:
+        raise UnauthenticatedError("unknown or revoked device token")
+    return device
+
+
+def _user_from_cookie(db: Session, request: Request, cookie: str) -> User | None:
+    ws = db.get(WebSession, token_digest(cookie))
+    if ws is None or ws.expires_at <= utcnow():
+        return None
+    user = db.get(User, ws.user_id)
+    if user is None or not user.is_active:
+        return None
+    if request.method not in SAFE_METHODS:
+        header = request.headers.get(CSRF_HEADER, "")
+        cookie_csrf = request.cookies.get(CSRF_COOKIE, "")
+        if not (header and hmac.compare_digest(header, ws.csrf_token)
+                and hmac.compare_digest(cookie_csrf, ws.csrf_token)):
+            raise ForbiddenError(f"CSRF check failed: send the {CSRF_COOKIE} cookie's value in the "
+                            f"{CSRF_HEADER} header")
+    return user
+
+
+def get_principal(request: Request, db: DbSession) -> Principal:
+    """Resolve the caller of ``request`` (see the module docstring)."""
+    ip = client_ip(request)
+    header = request.headers.get("authorization")
+    if header:
+        return Principal(device=_device_from_bearer(db, header), ip=ip)
+    cookie = request.cookies.get(SESSION_COOKIE)
+    if cookie:
+        user = _user_from_cookie(db, request, cookie)
+        if user is not None:
+            return Principal(user=user, ip=ip)
+    return Principal(ip=ip)
+
+
+CurrentPrincipal = Annotated[Principal, Depends(get_principal)]
+
+
+class Perm(StrEnum):
+    """What a route needs."""
+
+    ADMIN = "admin"
+    """a user with role admin"""
+    USER = "user"
+    """any logged-in user"""
+    CLINIC = "clinic"
+    """a user of the resource's clinic, or an admin"""
+    DEVICE = "device"
+    """a device, for its own runs only"""
+    ANY = "any"
+    """any authenticated caller, user or device"""
+
+
+def authorize(
+    principal: Principal, perm: Perm, *, clinic_id: int | None = None,
+    device_id: int | None = None, what: str = "this resource",
+) -> None:
+    """The permission check of every route; raises 401 or 403 with the reason."""
+    if principal.kind == "anonymous":
+        raise UnauthenticatedError("log in (session cookie) or send a device token")
+    if perm is Perm.ANY:
+        return
+    if perm is Perm.DEVICE:
+        if principal.device is None:
+            raise ForbiddenError("only a device (bridge) may call this")
+        if device_id is not None and device_id != principal.device.id:
+            raise ForbiddenError(f"{what} is not planned for this device")
+        return
+    user = principal.user
+    if user is None:
+        raise ForbiddenError("a device may only use the device API")
+    if perm is Perm.ADMIN and user.role != "admin":
+        raise ForbiddenError("only an admin may do this")
+    if perm is Perm.CLINIC and user.role != "admin" and clinic_id is not None \
+            and clinic_id != user.clinic_id:
+        raise ForbiddenError(f"{what} belongs to another clinic")
+
+
+def require(perm: Perm) -> Callable[[Principal], Principal]:
+    """A dependency that checks ``perm`` at role level before the request body is read."""
+
+    def dependency(principal: CurrentPrincipal) -> Principal:
+        authorize(principal, perm)
+        return principal
+
+    dependency.__name__ = f"require_{perm.value}"
+    return dependency
+
+
+AdminPrincipal = Annotated[Principal, Depends(require(Perm.ADMIN))]
+UserPrincipal = Annotated[Principal, Depends(require(Perm.USER))]
+DevicePrincipal = Annotated[Principal, Depends(require(Perm.DEVICE))]
+AnyPrincipal = Annotated[Principal, Depends(require(Perm.ANY))]

@@ -1,0 +1,102 @@
+"""Resource loaders used as route dependencies: load, then authorize (clinic or device scope).
+
+They run before the request body is validated, so an unauthorised caller gets 401/403 whatever
+it sends.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends
+from sqlalchemy.orm import Session
+
+from backend import audit
+from backend.auth import DevicePrincipal, Perm, Principal, UserPrincipal, authorize
+from backend.dbdeps import DbSession
+from backend.models import Job, ModelVersion, Patient, Run, TherapySession, TuningResult
+from backend.schemas import PathId
+from backend.services import modeling, patients, runs, sessions
+
+
+def audit_access(db: Session, principal: Principal, action: str, resource: str,
+                 resource_id: object, patient_id: int | None, **detail: object) -> None:
+    """Queue an audit entry for an access to patient data."""
+    audit.record(db, actor=principal.actor(), action=action, resource=resource,
+                 resource_id=resource_id, patient_id=patient_id,
+                 detail={k: v for k, v in detail.items() if v is not None})
+
+
+def _clinic_check(db: Session, principal: Principal, patient_id: int, what: str) -> Patient:
+    patient = patients.get_patient(db, patient_id=patient_id)
+    authorize(principal, Perm.CLINIC, clinic_id=patient.clinic_id, what=what)
+    return patient
+
+
+def load_patient(patient_id: PathId, principal: UserPrincipal, db: DbSession) -> Patient:
+    """The patient of the path, if the user may see it."""
+    return _clinic_check(db, principal, patient_id, f"patient {patient_id}")
+
+
+def load_session(session_id: PathId, principal: UserPrincipal, db: DbSession) -> TherapySession:
+    """The session of the path, if the user may see its patient."""
+    session = sessions.get_session(db, session_id=session_id)
+    _clinic_check(db, principal, session.patient_id, f"session {session_id}")
+    return session
+
+
+def load_run(run_id: PathId, principal: UserPrincipal, db: DbSession) -> Run:
+    """The run of the path, if the user may see its patient."""
+    run = runs.get_run(db, run_id=run_id)
+    _clinic_check(db, principal, run.patient_id, f"run {run_id}")
+    return run
+
+
+def load_device_run(run_id: PathId, principal: DevicePrincipal, db: DbSession) -> Run:
+    """The run of the path, locked, if it is planned for the calling device."""
+    run = runs.get_run(db, run_id=run_id, for_update=True)
+    authorize(principal, Perm.DEVICE, device_id=run.device_id, what=f"run {run_id}")
+    return run
+
+
+def load_model(model_id: PathId, principal: UserPrincipal, db: DbSession) -> ModelVersion:
+    """The model version of the path, if the user may see its patient."""
+    mv = modeling.get_model_version(db, model_id=model_id)
+    _clinic_check(db, principal, mv.patient_id, f"model {model_id}")
+    return mv
+
+
+def load_tuning(tuning_id: PathId, principal: UserPrincipal, db: DbSession) -> TuningResult:
+    """The tuning result of the path, if the user may see its patient."""
+    tr = modeling.get_tuning_result(db, tuning_id=tuning_id)
+    _clinic_check(db, principal, tr.patient_id, f"tuning result {tuning_id}")
+    return tr
+
+
+def load_job(job_id: PathId, principal: UserPrincipal, db: DbSession) -> Job:
+    """The job of the path, if the user may see its patient."""
+    job = modeling.get_job(db, job_id=job_id)
+    if job.patient_id is None:
+        authorize(principal, Perm.ADMIN)
+    else:
+        _clinic_check(db, principal, job.patient_id, f"job {job_id}")
+    return job
+
+
+PatientDep = Annotated[Patient, Depends(load_patient)]
+SessionDep = Annotated[TherapySession, Depends(load_session)]
+RunDep = Annotated[Run, Depends(load_run)]
+DeviceRunDep = Annotated[Run, Depends(load_device_run)]
+ModelDep = Annotated[ModelVersion, Depends(load_model)]
+TuningDep = Annotated[TuningResult, Depends(load_tuning)]
+JobDep = Annotated[Job, Depends(load_job)]
+
+
+def load_device_run_view(run_id: PathId, principal: DevicePrincipal, db: DbSession) -> Run:
+    """The run of the path (no row lock: for reads and long polls), if it is this device's."""
+    run = runs.get_run(db, run_id=run_id)
+    authorize(principal, Perm.DEVICE, device_id=run.device_id, what=f"run {run_id}")
+    return run
+
+
+DeviceRunViewDep = Annotated[Run, Depends(load_device_run_view)]

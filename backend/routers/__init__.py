@@ -1,0 +1,1 @@
+"""Thin HTTP routers: parse, authorize (dependencies), call a service, audit, answer."""

@@ -1,0 +1,104 @@
+"""Admin: clinics, users, devices, audit log."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Query
+from sqlalchemy import select
+
+from backend import audit
+from backend.auth import AdminPrincipal
+from backend.dbdeps import DbSession
+from backend.models import AuditEntry, Clinic, Device, User
+from backend.schemas import (
+    AuditEntryOut,
+    AuditVerifyOut,
+    ClinicIn,
+    ClinicOut,
+    DeviceIn,
+    DeviceOut,
+    DeviceWithToken,
+    PathId,
+    UserIn,
+    UserOut,
+    UserPatch,
+)
+from backend.services import accounts
+
+router = APIRouter(prefix="/api/v1", tags=["admin"])
+
+
+@router.get("/clinics", response_model=list[ClinicOut])
+def list_clinics(principal: AdminPrincipal, db: DbSession) -> list[Clinic]:
+    """Every clinic."""
+    return list(db.scalars(select(Clinic).order_by(Clinic.id)))
+
+
+@router.post("/clinics", response_model=ClinicOut, status_code=201)
+def create_clinic(body: ClinicIn, principal: AdminPrincipal, db: DbSession) -> Clinic:
+    """Add a clinic."""
+    return accounts.create_clinic(db, name=body.name)
+
+
+@router.get("/users", response_model=list[UserOut])
+def list_users(principal: AdminPrincipal, db: DbSession) -> list[User]:
+    """Every user."""
+    return list(db.scalars(select(User).order_by(User.id)))
+
+
+@router.post("/users", response_model=UserOut, status_code=201)
+def create_user(body: UserIn, principal: AdminPrincipal, db: DbSession) -> User:
+    """Add a user (Argon2-hashed password)."""
+    return accounts.create_user(db, username=body.username, password=body.password,
+                                role=body.role, clinic_id=body.clinic_id,
+                                full_name=body.full_name)
+
+
+@router.patch("/users/{user_id}", response_model=UserOut)
+def update_user(user_id: PathId, body: UserPatch, principal: AdminPrincipal,
+                db: DbSession) -> User:
+    """Change a user's password, role, name or active flag."""
+    return accounts.update_user(db, user_id=user_id, **body.model_dump(exclude_unset=True))
+
+
+@router.get("/devices", response_model=list[DeviceOut])
+def list_devices(principal: AdminPrincipal, db: DbSession) -> list[Device]:
+    """Every device."""
+    return list(db.scalars(select(Device).order_by(Device.id)))
+
+
+@router.post("/devices", response_model=DeviceWithToken, status_code=201)
+def create_device(body: DeviceIn, principal: AdminPrincipal, db: DbSession) -> DeviceWithToken:
+    """Register a device; the answer carries its API token, shown only this once."""
+    device, token = accounts.create_device(db, name=body.name, clinic_id=body.clinic_id)
+    return DeviceWithToken(**DeviceOut.model_validate(device).model_dump(), token=token)
+
+
+@router.post("/devices/{device_id}/revoke", response_model=DeviceOut)
+def revoke_device(device_id: PathId, principal: AdminPrincipal, db: DbSession) -> Device:
+    """Revoke a device's token."""
+    return accounts.revoke_device(db, device_id=device_id)
+
+
+@router.post("/devices/{device_id}/token", response_model=DeviceWithToken)
+def rotate_device_token(device_id: PathId, principal: AdminPrincipal,
+                        db: DbSession) -> DeviceWithToken:
+    """Issue a new token for a device (the old one stops working)."""
+    device, token = accounts.rotate_device_token(db, device_id=device_id)
+    return DeviceWithToken(**DeviceOut.model_validate(device).model_dump(), token=token)
+
+
+@router.get("/audit", response_model=list[AuditEntryOut])
+def list_audit(principal: AdminPrincipal, db: DbSession,
+               patient_id: int | None = Query(default=None, ge=1, le=2_147_483_647),
+               limit: int = Query(default=100, ge=1, le=1000)) -> list[AuditEntry]:
+    """The newest audit entries (optionally of one patient)."""
+    stmt = select(AuditEntry).order_by(AuditEntry.id.desc()).limit(limit)
+    if patient_id is not None:
+        stmt = stmt.where(AuditEntry.patient_id == patient_id)
+    return list(db.scalars(stmt))
+
+
+@router.get("/audit/verify", response_model=AuditVerifyOut)
+def verify_audit(principal: AdminPrincipal, db: DbSession) -> AuditVerifyOut:
+    """Check the whole hash chain: ok, or the first broken entry and why."""
+    return AuditVerifyOut(**audit.verify_chain(db))

@@ -1,0 +1,157 @@
+"""The device API (docs/device-api.md): claim, plan, chunks, finish, commands."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Annotated, Any
+
+from fastapi import APIRouter, BackgroundTasks, Path, Query, Request, Response
+from sqlalchemy import func, select
+from starlette.concurrency import run_in_threadpool
+
+from backend import audit
+from backend.auth import DevicePrincipal
+from backend.dbdeps import DbSession
+from backend.deps import DeviceRunDep, DeviceRunViewDep, audit_access
+from backend.models import Run, TherapySession, utcnow
+from backend.schemas import (
+    ChunkIn,
+    ChunkOut,
+    CommandOut,
+    FinishIn,
+    FinishOut,
+    HeartbeatIn,
+    HeartbeatOut,
+    Message,
+    PlanOut,
+    StartedIn,
+)
+from backend.services import runs
+
+router = APIRouter(prefix="/api/v1/device", tags=["device"])
+COMMAND_POLL_S = 0.02
+CLAIM_POLL_S = 0.1
+MAX_WAIT_S = 30.0
+ERRORS: dict[int | str, dict[str, Any]] = {409: {"model": Message}, 422: {"model": Message}}
+WaitS = Annotated[float, Query(ge=0, le=MAX_WAIT_S, allow_inf_nan=False)]
+
+
+def _plan(db: DbSession, run: Run) -> PlanOut:
+    session = db.get(TherapySession, run.session_id) if run.session_id else None
+    return PlanOut(**runs.plan_json(run, session))
+
+
+@router.post("/heartbeat", response_model=HeartbeatOut)
+def heartbeat(body: HeartbeatIn, principal: DevicePrincipal, db: DbSession) -> HeartbeatOut:
+    """The bridge is alive; answers how many confirmed runs wait for it."""
+    device = principal.device
+    assert device is not None
+    device.last_seen_at, device.last_state = utcnow(), body.model_dump()
+    waiting = db.scalar(select(func.count()).select_from(Run).where(
+        Run.device_id == device.id, Run.status == "confirmed")) or 0
+    return HeartbeatOut(device_id=device.id, server_time=utcnow(), confirmed_runs=waiting)
+
+
+def _claim(request: Request, device_id: int, actor: audit.Actor) -> PlanOut | None:
+    with request.app.state.sessionmaker() as db:
+        run = runs.claim_next(db, device_id=device_id)
+        if run is None:
+            db.rollback()
+            return None
+        plan = _plan(db, run)
+        audit.record(db, actor=actor, action="read", resource="plan", resource_id=run.id,
+                     patient_id=run.patient_id, detail={"step": "claim"})
+        db.commit()
+        return plan
+
+
+@router.get("/runs/next", response_model=PlanOut, responses={204: {"description": "no run"}})
+async def next_run(principal: DevicePrincipal, db: DbSession, request: Request,
+                   wait_s: WaitS = 0.0) -> Any:
+    """Long poll: claim the oldest confirmed run of this device (200 plan), else 204."""
+    assert principal.device is not None
+    device_id, actor = principal.device.id, principal.actor()
+    await run_in_threadpool(db.close)  # hold no connection while waiting
+    deadline = time.monotonic() + wait_s
+    while True:
+        plan = await run_in_threadpool(_claim, request, device_id, actor)
+        if plan is not None:
+            return plan
+        if time.monotonic() >= deadline:
+            return Response(status_code=204)
+        await asyncio.sleep(CLAIM_POLL_S)
+
+
+@router.get("/runs/{run_id}", response_model=PlanOut)
+def get_plan(run: DeviceRunViewDep, principal: DevicePrincipal, db: DbSession) -> PlanOut:
+    """The plan of one of this device's runs."""
+    audit_access(db, principal, "read", "plan", run.id, run.patient_id)
+    return _plan(db, run)
+
+
+@router.post("/runs/{run_id}/started", response_model=PlanOut, responses=ERRORS)
+def started(body: StartedIn, run: DeviceRunDep, principal: DevicePrincipal, db: DbSession,
+            request: Request, background: BackgroundTasks) -> PlanOut:
+    """The bridge started the run's real-time loop."""
+    run = runs.mark_started(db, run=run)
+    audit_access(db, principal, "update", "run", run.id, run.patient_id, step="started")
+    background.add_task(request.app.state.live.publish, run.id,
+                        {"type": "status", "status": run.status})
+    return _plan(db, run)
+
+
+@router.put("/runs/{run_id}/chunks/{seq}", response_model=ChunkOut, status_code=201,
+            responses={200: {"model": ChunkOut, "description": "identical duplicate"},
+                       413: {"model": Message}, **ERRORS})
+def put_chunk(body: ChunkIn, run: DeviceRunDep, principal: DevicePrincipal, db: DbSession,
+              request: Request, response: Response, background: BackgroundTasks,
+              seq: Annotated[int, Path(ge=0, le=100_000)]) -> ChunkOut:
+    """Store chunk ``seq`` (201), or acknowledge an identical retry (200)."""
+    columns: dict[str, list[float]] = {"t_s": body.t_s, "ref_deg": body.ref_deg,
+                                       "angle_deg": body.angle_deg, "pw_us": body.pw_us,
+                                       **body.extra}
+    stored, chunk = runs.ingest_chunk(db, run=run, seq=seq, columns=columns)
+    if not stored:
+        response.status_code = 200
+    else:
+        audit_access(db, principal, "create", "samples", run.id, run.patient_id, seq=seq,
+                     n=chunk.n_samples)
+        background.add_task(request.app.state.live.publish, run.id,
+                            {"type": "chunk", "seq": seq, **columns})
+        if run.status in runs.TERMINAL:
+            background.add_task(request.app.state.live.publish, run.id,
+                                {"type": "status", "status": run.status})
+    return ChunkOut(run_id=run.id, seq=seq, n_samples=chunk.n_samples, stored=stored)
+
+
+@router.post("/runs/{run_id}/finish", response_model=FinishOut, responses=ERRORS)
+def finish(body: FinishIn, run: DeviceRunDep, principal: DevicePrincipal, db: DbSession,
+           request: Request, background: BackgroundTasks) -> FinishOut:
+    """The bridge's final report; the run finishes once all its chunks are stored."""
+    run = runs.finish_run(db, run=run, report=body.model_dump(mode="json"))
+    audit_access(db, principal, "update", "run", run.id, run.patient_id, step="finish",
+                 status=body.status)
+    background.add_task(request.app.state.live.publish, run.id,
+                        {"type": "status", "status": run.status})
+    return FinishOut(run_id=run.id, status=run.status,
+                     missing_chunks=runs.missing_chunks(db, run=run))
+
+
+def _command(request: Request, run_id: int) -> dict[str, Any]:
+    with request.app.state.sessionmaker() as db:
+        return runs.stop_command(runs.get_run(db, run_id=run_id))
+
+
+@router.get("/runs/{run_id}/commands", response_model=CommandOut)
+async def commands(run: DeviceRunViewDep, principal: DevicePrincipal, db: DbSession,
+                   request: Request, wait_s: WaitS = 0.0) -> CommandOut:
+    """Long poll: answers as soon as a stop is requested (checked every 20 ms in the DB)."""
+    run_id = run.id
+    await run_in_threadpool(db.close)
+    deadline = time.monotonic() + wait_s
+    while True:
+        command = await run_in_threadpool(_command, request, run_id)
+        if command["stop"] or time.monotonic() >= deadline:
+            return CommandOut(**command)
+        await asyncio.sleep(COMMAND_POLL_S)

@@ -1,0 +1,142 @@
+"""Runs as the clinician sees them: confirm, stop, samples, metrics, live stream."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+from collections.abc import AsyncIterator
+from typing import Annotated, Any
+
+from fastapi import APIRouter, BackgroundTasks, Query, Request, Response
+from fastapi.responses import StreamingResponse
+from starlette.concurrency import run_in_threadpool
+
+from backend.auth import UserPrincipal
+from backend.dbdeps import DbSession
+from backend.deps import RunDep, audit_access
+from backend.live import sse
+from backend.models import Run
+from backend.schemas import Message, MetricsOut, RunOut, SamplesOut
+from backend.services import recording_store as store
+from backend.services import runs
+from nmes.recordings import to_csv
+
+router = APIRouter(prefix="/api/v1/runs", tags=["runs"])
+LIVE_POLL_S = 2.0
+LIVE_MAX_S = 3600.0
+
+
+def publish_status(request: Request, run_id: int, status: str) -> None:
+    """Tell live subscribers the run's status changed."""
+    request.app.state.live.publish(run_id, {"type": "status", "status": status})
+
+
+@router.get("/{run_id}", response_model=RunOut)
+def get_run(run: RunDep, principal: UserPrincipal, db: DbSession) -> Run:
+    """One run."""
+    audit_access(db, principal, "read", "run", run.id, run.patient_id)
+    return run
+
+
+@router.post("/{run_id}/confirm", response_model=RunOut, responses={409: {"model": Message}})
+def confirm(run: RunDep, principal: UserPrincipal, db: DbSession) -> Run:
+    """The clinician confirms a planned run: the device may now claim it."""
+    assert principal.user is not None
+    run = runs.confirm_run(db, run=run, user_id=principal.user.id)
+    audit_access(db, principal, "update", "run", run.id, run.patient_id, step="confirm")
+    return run
+
+
+@router.post("/{run_id}/stop", response_model=RunOut, responses={409: {"model": Message}})
+def stop(run: RunDep, principal: UserPrincipal, db: DbSession, request: Request,
+         background: BackgroundTasks) -> Run:
+    """Stop a run: the bridge's commands long poll answers within ~20 ms."""
+    run = runs.request_stop(db, run=run)
+    audit_access(db, principal, "update", "run", run.id, run.patient_id, step="stop")
+    background.add_task(publish_status, request, run.id, run.status)
+    return run
+
+
+@router.get("/{run_id}/samples", response_model=SamplesOut)
+def samples(run: RunDep, principal: UserPrincipal, db: DbSession,
+            max_points: Annotated[int | None, Query(ge=2, le=1_000_000)] = None) -> Response:
+    """The run's samples by column, optionally decimated to ``max_points`` for plotting."""
+    body = runs.read_samples(db, run=run, max_points=max_points)
+    audit_access(db, principal, "read", "samples", run.id, run.patient_id)
+    # json.dumps of plain lists is several times faster than FastAPI's encoder for 50k floats
+    return Response(content=json.dumps(body, separators=(",", ":")),
+                    media_type="application/json")
+
+
+@router.get("/{run_id}/samples.csv", response_class=Response,
+            responses={200: {"content": {"text/csv": {}}}})
+def samples_csv(run: RunDep, principal: UserPrincipal, db: DbSession) -> Response:
+    """The run's recording in the interchange format (SPEC section 9)."""
+    cols = store.load_columns(db, run_id=run.id, columns=run.columns or store.REQUIRED_COLUMNS)
+    audit_access(db, principal, "export", "samples", run.id, run.patient_id)
+    text = to_csv(store.to_recording(cols)) if cols["t_s"].size else \
+        ",".join(run.columns or store.REQUIRED_COLUMNS) + "\n"
+    return Response(content=text, media_type="text/csv",
+                    headers={"Content-Disposition": f'attachment; filename="run-{run.id}.csv"'})
+
+
+@router.get("/{run_id}/metrics", response_model=MetricsOut)
+def metrics(run: RunDep, principal: UserPrincipal, db: DbSession) -> MetricsOut:
+    """Metrics of the run (SPEC section 6), once it is finished."""
+    audit_access(db, principal, "read", "metrics", run.id, run.patient_id)
+    return MetricsOut(run_id=run.id, status=run.status, metrics=run.metrics)
+
+
+def _run_status(request: Request, run_id: int) -> str:
+    with request.app.state.sessionmaker() as db:
+        return runs.get_run(db, run_id=run_id).status
+
+
+@router.get("/{run_id}/live", response_class=StreamingResponse,
+            responses={200: {"content": {"text/event-stream": {}}}})
+def live(run: RunDep, principal: UserPrincipal, db: DbSession,
+         request: Request) -> StreamingResponse:
+    """Server-sent events of a run: ``status`` and ``chunk`` (columnar samples) events.
+
+    The stream ends with the run (completed, stopped, cancelled).
+    """
+    audit_access(db, principal, "read", "live", run.id, run.patient_id)
+    hub, run_id, first_status = request.app.state.live, run.id, run.status
+
+    async def events() -> AsyncIterator[str]:
+        yield sse("status", {"type": "status", "status": first_status})
+        if first_status in runs.TERMINAL:
+            return
+        queue: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
+
+        async def pump() -> None:
+            async for event in hub.subscribe(run_id):
+                await queue.put(event)
+
+        # the subscription runs in its own task: timing out a queue read is safe, timing
+        # out the generator itself would close it
+        task = asyncio.create_task(pump())
+        waited = 0.0
+        try:
+            while waited < LIVE_MAX_S:
+                try:
+                    event = await asyncio.wait_for(queue.get(), LIVE_POLL_S)
+                except TimeoutError:
+                    waited += LIVE_POLL_S
+                    status = await run_in_threadpool(_run_status, request, run_id)
+                    if status in runs.TERMINAL:
+                        yield sse("status", {"type": "status", "status": status})
+                        return
+                    yield ": keep-alive\n\n"
+                    continue
+                yield sse(event["type"], event)
+                if event["type"] == "status" and event["status"] in runs.TERMINAL:
+                    return
+        finally:
+            task.cancel()
+            with contextlib.suppress(BaseException):
+                await task
+
+    return StreamingResponse(events(), media_type="text/event-stream",
+                             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})

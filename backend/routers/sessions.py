@@ -1,0 +1,166 @@
+"""Sessions and their step actions (the state machine of SPEC section 2), runs, tuning."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from backend.auth import UserPrincipal
+from backend.dbdeps import DbSession
+from backend.deps import SessionDep, TuningDep, audit_access
+from backend.models import Run, TuningResult
+from backend.routers.views import session_out
+from backend.schemas import (
+    ChooseIn,
+    CloseIn,
+    Message,
+    MotorPointIn,
+    RhoIn,
+    RhoOut,
+    RunOut,
+    RunPlanIn,
+    SessionDetail,
+    SessionOut,
+    SetupDefaults,
+    SetupIn,
+    TuningCompleteIn,
+    TuningIn,
+    TuningOut,
+)
+from backend.services import modeling, runs, sessions
+
+router = APIRouter(prefix="/api/v1", tags=["sessions"])
+STEP_ERRORS: dict[int | str, dict[str, object]] = {409: {"model": Message},
+                                                   422: {"model": Message}}
+
+
+@router.get("/sessions/{session_id}", response_model=SessionDetail)
+def get_session(session: SessionDep, principal: UserPrincipal, db: DbSession) -> SessionDetail:
+    """A session, the step it is at and the setup defaults."""
+    audit_access(db, principal, "read", "session", session.id, session.patient_id)
+    defaults = SetupDefaults(**sessions.setup_defaults(db, session=session))
+    return SessionDetail(**session_out(session).model_dump(), defaults=defaults)
+
+
+def _step(db: DbSession, principal: UserPrincipal, session_id: int, patient_id: int,
+          step: str) -> None:
+    audit_access(db, principal, "update", "session", session_id, patient_id, step=step)
+
+
+@router.post("/sessions/{session_id}/setup", response_model=SessionOut, responses=STEP_ERRORS)
+def setup(body: SetupIn, session: SessionDep, principal: UserPrincipal,
+          db: DbSession) -> SessionOut:
+    """Step 1: stimulation settings and the device."""
+    s = sessions.setup(db, session=session, **body.model_dump())
+    _step(db, principal, s.id, s.patient_id, "setup")
+    return session_out(s)
+
+
+@router.post("/sessions/{session_id}/motor-point", response_model=SessionOut,
+             responses=STEP_ERRORS)
+def motor_point(body: MotorPointIn, session: SessionDep, principal: UserPrincipal,
+                db: DbSession) -> SessionOut:
+    """Step 2: the motor point (offered again next session)."""
+    s = sessions.record_motor_point(db, session=session, motor_point=body.model_dump())
+    _step(db, principal, s.id, s.patient_id, "motor_point")
+    return session_out(s)
+
+
+@router.post("/sessions/{session_id}/rho", response_model=RhoOut, responses=STEP_ERRORS)
+def rho(body: RhoIn, session: SessionDep, principal: UserPrincipal, db: DbSession) -> RhoOut:
+    """Step 3: rho_min, rho_max and the upper bound."""
+    s, advice = sessions.set_rho(db, session=session, **body.model_dump())
+    _step(db, principal, s.id, s.patient_id, "rho")
+    return RhoOut(session=session_out(s), advice=advice)
+
+
+@router.post("/sessions/{session_id}/identification/complete", response_model=SessionOut,
+             responses=STEP_ERRORS)
+def identification_complete(session: SessionDep, principal: UserPrincipal,
+                            db: DbSession) -> SessionOut:
+    """Step 4 done (first session): the identification run is recorded."""
+    s = sessions.complete_identification(db, session=session)
+    _step(db, principal, s.id, s.patient_id, "identification")
+    return session_out(s)
+
+
+@router.post("/sessions/{session_id}/tuning/complete", response_model=SessionOut,
+             responses=STEP_ERRORS)
+def tuning_complete(body: TuningCompleteIn, session: SessionDep, principal: UserPrincipal,
+                    db: DbSession) -> SessionOut:
+    """Steps 5-6 done: gains chosen."""
+    s = sessions.complete_tuning(db, session=session, **body.model_dump())
+    _step(db, principal, s.id, s.patient_id, "tuning")
+    return session_out(s)
+
+
+@router.post("/sessions/{session_id}/close", response_model=SessionOut, responses=STEP_ERRORS)
+def close(body: CloseIn, session: SessionDep, principal: UserPrincipal,
+          db: DbSession) -> SessionOut:
+    """Step 8: close the session."""
+    s = sessions.close(db, session=session, abandon=body.abandon)
+    _step(db, principal, s.id, s.patient_id, "close")
+    return session_out(s)
+
+
+@router.get("/sessions/{session_id}/runs", response_model=list[RunOut])
+def list_runs(session: SessionDep, principal: UserPrincipal, db: DbSession) -> list[Run]:
+    """The session's runs."""
+    audit_access(db, principal, "read", "run_list", session.id, session.patient_id)
+    return runs.list_runs(db, session_id=session.id)
+
+
+@router.post("/sessions/{session_id}/runs", response_model=RunOut, status_code=201,
+             responses=STEP_ERRORS)
+def plan_run(body: RunPlanIn, session: SessionDep, principal: UserPrincipal,
+             db: DbSession) -> Run:
+    """Plan a run in the step that allows its kind; it starts only once confirmed."""
+    assert principal.user is not None
+    params = body.model_dump(exclude={"kind"})
+    if body.gains is not None:
+        params["gains"] = body.gains.model_dump()
+    run = runs.plan_run(db, session=session, kind=body.kind, created_by_id=principal.user.id,
+                        params=params)
+    audit_access(db, principal, "create", "run", run.id, run.patient_id, kind=run.kind)
+    return run
+
+
+@router.get("/sessions/{session_id}/tuning-results", response_model=list[TuningOut])
+def list_tuning(session: SessionDep, principal: UserPrincipal,
+                db: DbSession) -> list[TuningResult]:
+    """The session's tuning results."""
+    audit_access(db, principal, "read", "tuning_list", session.id, session.patient_id)
+    return modeling.list_tuning_results(db, session_id=session.id)
+
+
+@router.post("/sessions/{session_id}/tuning-results", response_model=TuningOut,
+             status_code=201, responses=STEP_ERRORS)
+def create_tuning(body: TuningIn, session: SessionDep, principal: UserPrincipal,
+                  db: DbSession) -> TuningResult:
+    """Store ranked candidates of a tuner run for this session (workers do it directly)."""
+    sessions.require_state(session, "tuning")
+    tr = modeling.create_tuning_result(
+        db, session=session, reference=body.reference,
+        candidates=[c.model_dump() for c in body.candidates], settings=body.settings,
+        model_version_id=body.model_version_id)
+    audit_access(db, principal, "create", "tuning_result", tr.id, tr.patient_id)
+    return tr
+
+
+@router.get("/tuning-results/{tuning_id}", response_model=TuningOut)
+def get_tuning(tuning: TuningDep, principal: UserPrincipal, db: DbSession) -> TuningResult:
+    """A tuning result with its ranked candidates."""
+    audit_access(db, principal, "read", "tuning_result", tuning.id, tuning.patient_id)
+    return tuning
+
+
+@router.post("/tuning-results/{tuning_id}/choose", response_model=TuningOut,
+             responses=STEP_ERRORS)
+def choose(body: ChooseIn, tuning: TuningDep, principal: UserPrincipal,
+           db: DbSession) -> TuningResult:
+    """The clinician picks a candidate's gains for this reference."""
+    assert principal.user is not None
+    tr = modeling.choose_gains(db, tuning=tuning, user_id=principal.user.id,
+                               candidate_index=body.candidate_index)
+    audit_access(db, principal, "update", "tuning_result", tr.id, tr.patient_id,
+                 chosen=body.candidate_index)
+    return tr

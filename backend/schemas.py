@@ -1,0 +1,654 @@
+"""Pydantic 2 request and response bodies of the JSON API."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated, Any, Literal
+
+from fastapi import Path
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+
+from nmes.control import STIMULATOR_PW_LIMIT_US
+
+MAX_ID = 2_147_483_647
+MAX_CHUNK = 4000
+
+
+def _no_nul(value: str) -> str:
+    if "\x00" in value:
+        raise ValueError("text must not contain NUL characters")
+    return value
+
+
+Text = Annotated[str, AfterValidator(_no_nul)]
+Name = Annotated[str, Field(min_length=1, max_length=200), AfterValidator(_no_nul)]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+PwUs = Annotated[float, Field(gt=0, le=STIMULATOR_PW_LIMIT_US, allow_inf_nan=False)]
+IdField = Annotated[int, Field(ge=1, le=MAX_ID)]
+PathId = Annotated[int, Path(ge=1, le=MAX_ID)]
+Condition = Literal["healthy", "sci"]
+Reference = Literal["sine", "step"]
+
+
+class Orm(BaseModel):
+    """Base for responses read from ORM objects."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+
+class Message(BaseModel):
+    """An error or a plain acknowledgement."""
+
+    detail: str
+
+
+class ErrorItem(BaseModel):
+    """One problem of a request that failed validation."""
+
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class Problem(BaseModel):
+    """A 422 answer: ``detail`` says what is wrong; ``errors`` lists each field's problem."""
+
+    detail: str
+    errors: list[ErrorItem] | None = None
+
+
+class LoginIn(BaseModel):
+    """Credentials."""
+
+    username: Annotated[str, Field(min_length=1, max_length=100), AfterValidator(_no_nul)]
+    password: Annotated[str, Field(min_length=1, max_length=200), AfterValidator(_no_nul)]
+
+
+class ClinicIn(BaseModel):
+    """A new clinic."""
+
+    name: Name
+
+
+class ClinicOut(Orm):
+    """A clinic."""
+
+    id: int
+    name: str
+    created_at: dt.datetime
+
+
+class UserIn(BaseModel):
+    """A new user."""
+
+    username: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.@-]{1,100}$")]
+    password: Annotated[str, Field(min_length=8, max_length=200), AfterValidator(_no_nul)]
+    role: Literal["admin", "clinician"]
+    clinic_id: IdField
+    full_name: Annotated[str, Field(max_length=200), AfterValidator(_no_nul)] = ""
+
+
+class UserPatch(BaseModel):
+    """Changes to a user."""
+
+    password: Annotated[str, Field(min_length=8, max_length=200),
+                        AfterValidator(_no_nul)] | None = None
+    role: Literal["admin", "clinician"] | None = None
+    is_active: bool | None = None
+    full_name: Annotated[str, Field(max_length=200), AfterValidator(_no_nul)] | None = None
+
+
+class UserOut(Orm):
+    """A user (never the password hash)."""
+
+    id: int
+    username: str
+    role: str
+    clinic_id: int
+    full_name: str
+    is_active: bool
+    created_at: dt.datetime
+
+
+class LoginOut(BaseModel):
+    """A new browser session; the CSRF token is also in the ``nmes_csrf`` cookie."""
+
+    user: UserOut
+    csrf_token: str
+    expires_at: dt.datetime
+
+
+class DeviceIn(BaseModel):
+    """A new device bridge."""
+
+    name: Name
+    clinic_id: IdField
+
+
+class DeviceOut(Orm):
+    """A device bridge."""
+
+    id: int
+    name: str
+    clinic_id: int
+    revoked_at: dt.datetime | None
+    last_seen_at: dt.datetime | None
+    created_at: dt.datetime
+
+
+class DeviceWithToken(DeviceOut):
+    """A device with its API token: shown once, stored hashed."""
+
+    token: str
+
+
+class MeOut(BaseModel):
+    """Who is calling."""
+
+    kind: Literal["user", "device"]
+    user: UserOut | None
+    device: DeviceOut | None
+
+
+class PatientBase(BaseModel):
+    """Clinical description of a patient (pseudonymous)."""
+
+    birth_year: Annotated[int, Field(ge=1900, le=2100)] | None = None
+    sex: Literal["female", "male", "other"] | None = None
+    injury_level: Annotated[str, Field(max_length=20), AfterValidator(_no_nul)] | None = None
+    injury_date: dt.date | None = None
+    ais_grade: Literal["A", "B", "C", "D", "E"] | None = None
+    notes: Annotated[str, Field(max_length=5000), AfterValidator(_no_nul)] = ""
+
+
+class PatientIn(PatientBase):
+    """A new patient; ``clinic_id`` is the caller's clinic unless an admin names one."""
+
+    code: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,40}$")]
+    condition: Condition
+    clinic_id: IdField | None = None
+
+
+class PatientPatch(BaseModel):
+    """Changes to a patient; only the fields given are changed."""
+
+    code: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,40}$")] | None = None
+    condition: Condition | None = None
+    birth_year: Annotated[int, Field(ge=1900, le=2100)] | None = None
+    sex: Literal["female", "male", "other"] | None = None
+    injury_level: Annotated[str, Field(max_length=20), AfterValidator(_no_nul)] | None = None
+    injury_date: dt.date | None = None
+    ais_grade: Literal["A", "B", "C", "D", "E"] | None = None
+    notes: Annotated[str, Field(max_length=5000), AfterValidator(_no_nul)] | None = None
+
+
+class PatientOut(Orm):
+    """A patient."""
+
+    id: int
+    clinic_id: int
+    code: str
+    condition: str
+    birth_year: int | None
+    sex: str | None
+    injury_level: str | None
+    injury_date: dt.date | None
+    ais_grade: str | None
+    notes: str
+    created_at: dt.datetime
+    updated_at: dt.datetime
+
+
+class PatientPage(BaseModel):
+    """A page of a patient search."""
+
+    items: list[PatientOut]
+    total: int
+
+
+class SessionCreate(BaseModel):
+    """Open a session."""
+
+    session_date: dt.date | None = None
+
+
+class SetupDefaults(BaseModel):
+    """What the setup form offers."""
+
+    frequency_hz: float
+    current_ma: float
+    electrode: str
+    previous_motor_point: dict[str, Any] | None
+    needs_identification: bool
+
+
+class SessionOut(Orm):
+    """A session and the step it is at."""
+
+    id: int
+    patient_id: int
+    number: int
+    state: str
+    next_action: str
+    clinician_id: int | None
+    device_id: int | None
+    session_date: dt.date
+    frequency_hz: float | None
+    current_ma: float | None
+    electrode: str | None
+    resting_angle_deg: float | None
+    motor_point: dict[str, Any] | None
+    rho_min_us: float | None
+    rho_max_us: float | None
+    pw_upper_us: float | None
+    created_at: dt.datetime
+    closed_at: dt.datetime | None
+
+
+class SessionDetail(SessionOut):
+    """A session with the setup defaults."""
+
+    defaults: SetupDefaults
+
+
+class SetupIn(BaseModel):
+    """Step 1: stimulation settings and the device."""
+
+    frequency_hz: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = 25.0
+    current_ma: Annotated[float, Field(gt=0, le=200, allow_inf_nan=False)]
+    electrode: Annotated[str, Field(min_length=1, max_length=100), AfterValidator(_no_nul)] = \
+        "50x90 mm"
+    resting_angle_deg: Annotated[float, Field(ge=-90, le=180, allow_inf_nan=False)]
+    device_id: IdField
+
+
+class MotorPointIn(BaseModel):
+    """Step 2: where the electrodes go (the skin spot with the lowest motor threshold)."""
+
+    description: Annotated[str, Field(min_length=1, max_length=500), AfterValidator(_no_nul)]
+    x_mm: Annotated[float, Field(ge=-1000, le=1000, allow_inf_nan=False)] | None = None
+    y_mm: Annotated[float, Field(ge=-1000, le=1000, allow_inf_nan=False)] | None = None
+    threshold_ma: Annotated[float, Field(ge=0, le=200, allow_inf_nan=False)] | None = None
+
+
+class RhoIn(BaseModel):
+    """Step 3: rho_min, rho_max and the upper bound (default rho_max)."""
+
+    rho_min_us: PwUs
+    rho_max_us: PwUs
+    pw_upper_us: PwUs | None = None
+
+
+class RhoOut(BaseModel):
+    """The session after the rho step, with an advice when rho_max is near the limit."""
+
+    session: SessionOut
+    advice: str | None
+
+
+class TuningCompleteIn(BaseModel):
+    """End of the tuning step."""
+
+    allow_without_tuned_gains: bool = False
+
+
+class CloseIn(BaseModel):
+    """Close a session (``abandon`` closes it from any step)."""
+
+    abandon: bool = False
+
+
+class Gains(BaseModel):
+    """RISE gains, all finite and > 0."""
+
+    alpha1: Annotated[float, Field(gt=0, le=1e6, allow_inf_nan=False)]
+    alpha2: Annotated[float, Field(gt=0, le=1e6, allow_inf_nan=False)]
+    ks: Annotated[float, Field(gt=0, le=1e6, allow_inf_nan=False)]
+    beta: Annotated[float, Field(gt=0, le=1e6, allow_inf_nan=False)]
+
+
+class RunPlanIn(BaseModel):
+    """Plan a run; which fields apply depends on ``kind`` (see the services)."""
+
+    kind: Literal["rho_test", "identification", "controlled"]
+    mode: Literal["single", "auto"] | None = None
+    pw_us: PwUs | None = None
+    pw_upper_us: PwUs | None = None
+    seed: Annotated[int, Field(ge=0, le=MAX_ID)] | None = None
+    duration_s: Annotated[float, Field(gt=0, le=600, allow_inf_nan=False)] | None = None
+    reference: Reference | None = None
+    gains_source: Literal["tuned", "empirical"] | None = None
+    gains: Gains | None = None
+    tuning_result_id: IdField | None = None
+    tau_s: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] | None = None
+
+
+class RunOut(Orm):
+    """A run: plan, status and summary."""
+
+    id: int
+    patient_id: int
+    session_id: int | None
+    device_id: int | None
+    kind: str
+    role: str | None
+    reference: str | None
+    alpha1: float | None
+    alpha2: float | None
+    ks: float | None
+    beta: float | None
+    gains_source: str | None
+    tuning_result_id: int | None
+    pw0_us: float | None
+    pw_upper_us: float
+    duration_s: float
+    current_ma: float | None
+    frequency_hz: float | None
+    ts_s: float
+    tau_s: float | None
+    seed: int | None
+    rho_min_us: float | None
+    rho_max_us: float | None
+    mode: str | None
+    pw_us: float | None
+    status: str
+    stop_cause: str | None
+    stop_t_s: float | None
+    stop_requested_at: dt.datetime | None
+    timing: dict[str, Any] | None
+    rho_result: dict[str, Any] | None
+    metrics: dict[str, Any] | None
+    columns: list[str] | None
+    n_chunks: int
+    n_samples: int
+    source_name: str | None
+    created_at: dt.datetime
+    confirmed_at: dt.datetime | None
+    claimed_at: dt.datetime | None
+    started_at: dt.datetime | None
+    ended_at: dt.datetime | None
+    finished_at: dt.datetime | None
+
+
+class SamplesOut(BaseModel):
+    """Columnar samples of a run (``columns`` maps a column name to its values)."""
+
+    run_id: int
+    n_samples: int
+    n_points: int
+    columns: dict[str, list[float]]
+
+
+class MetricsOut(BaseModel):
+    """Metrics of a finished run (null until it is finished)."""
+
+    run_id: int
+    status: str
+    metrics: dict[str, Any] | None
+
+
+class HeartbeatIn(BaseModel):
+    """A bridge's heartbeat."""
+
+    bridge_version: Annotated[str, Field(max_length=50), AfterValidator(_no_nul)] | None = None
+    state: Literal["idle", "running", "error"] | None = None
+    run_id: IdField | None = None
+
+
+class HeartbeatOut(BaseModel):
+    """The backend's answer to a heartbeat."""
+
+    device_id: int
+    server_time: dt.datetime
+    confirmed_runs: int
+
+
+class PlanOut(BaseModel):
+    """The plan a bridge executes (docs/device-api.md)."""
+
+    run_id: int
+    session_id: int | None
+    status: str
+    condition: Condition
+    kind: str
+    reference: str | None
+    gains: Gains | None
+    gains_source: str | None
+    pw0_us: float | None
+    pw_upper_us: float
+    duration_s: float
+    current_ma: float | None
+    frequency_hz: float | None
+    ts_s: float
+    tau_s: float | None
+    resting_angle_deg: float | None
+    seed: int | None
+    rho_min_us: float | None
+    rho_max_us: float | None
+    mode: str | None
+    pw_us: float | None
+    theta_min_deg: float
+    theta_max_deg: float
+    max_chunk_samples: int
+
+
+class StartedIn(BaseModel):
+    """The bridge started a run."""
+
+    started_at: dt.datetime | None = None
+
+
+ChunkColumn = Annotated[list[Finite], Field(min_length=1, max_length=MAX_CHUNK)]
+
+
+class ChunkIn(BaseModel):
+    """Samples of one chunk of a run, by column."""
+
+    t_s: ChunkColumn
+    ref_deg: ChunkColumn
+    angle_deg: ChunkColumn
+    pw_us: ChunkColumn
+    extra: Annotated[dict[str, ChunkColumn], Field(max_length=8)] = Field(default_factory=dict)
+
+
+class ChunkOut(BaseModel):
+    """Whether a chunk was stored (201) or was an identical duplicate (200)."""
+
+    run_id: int
+    seq: int
+    n_samples: int
+    stored: bool
+
+
+class Timing(BaseModel):
+    """Real-time statistics of the bridge's loop."""
+
+    tick_p50_ms: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
+    tick_p99_ms: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
+    jitter_ms: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
+    missed_deadlines: Annotated[int, Field(ge=0, le=MAX_ID)] = 0
+
+
+class RhoStep(BaseModel):
+    """One open-loop step of a rho test."""
+
+    pw_us: Annotated[float, Field(ge=0, le=STIMULATOR_PW_LIMIT_US, allow_inf_nan=False)]
+    angle_deg: Finite
+
+
+class RhoResult(BaseModel):
+    """Outcome of a rho test."""
+
+    rho_min_us: PwUs | None = None
+    rho_max_us: PwUs | None = None
+    steps: Annotated[list[RhoStep], Field(max_length=200)] = Field(default_factory=list)
+    advise_raise_current: bool = False
+
+
+StopCause = Literal["patient_button", "browser_stop", "angle_missing", "angle_frozen",
+                    "angle_out_of_range", "deadline_missed", "link_lost", "tracking_lost",
+                    "duration_limit", "bridge_error"]
+
+
+class FinishIn(BaseModel):
+    """The bridge's final report of a run."""
+
+    status: Literal["completed", "stopped"]
+    stop_cause: StopCause | None = None
+    stop_t_s: Annotated[float, Field(ge=0, le=3600, allow_inf_nan=False)] | None = None
+    n_chunks: Annotated[int, Field(ge=0, le=100_000)]
+    n_samples: Annotated[int, Field(ge=0, le=100_000_000)]
+    timing: Timing | None = None
+    rho_result: RhoResult | None = None
+
+
+class FinishOut(BaseModel):
+    """State of a run after its finish report."""
+
+    run_id: int
+    status: str
+    missing_chunks: list[int]
+
+
+class CommandOut(BaseModel):
+    """What the bridge must do: stop, or carry on."""
+
+    stop: bool
+    cause: str | None
+    requested_at: dt.datetime | None
+
+
+class ModelOut(Orm):
+    """A model version of a patient (weights downloadable apart)."""
+
+    id: int
+    patient_id: int
+    version: int
+    architecture: str
+    ts_s: float | None
+    metrics: dict[str, Any]
+    weights_sha256: str
+    weights_bytes: int
+    job_id: int | None
+    notes: str
+    created_at: dt.datetime
+    run_ids: list[int]
+
+
+class Candidate(BaseModel):
+    """One ranked gain set of the tuner."""
+
+    gains: Gains
+    cost: Finite | None = None
+    response: dict[str, Any] | None = None
+
+
+class TuningIn(BaseModel):
+    """A tuning result (the workers write these; the API lets an offline tuner do it too)."""
+
+    reference: Reference
+    candidates: Annotated[list[Candidate], Field(min_length=1, max_length=200)]
+    settings: dict[str, Any] = Field(default_factory=dict)
+    model_version_id: IdField | None = None
+
+
+class TuningOut(Orm):
+    """A tuning result with its ranked candidates and the chosen gains."""
+
+    id: int
+    patient_id: int
+    session_id: int | None
+    model_version_id: int | None
+    reference: str
+    settings: dict[str, Any]
+    candidates: list[dict[str, Any]]
+    chosen_index: int | None
+    chosen_gains: dict[str, Any] | None
+    chosen_by_id: int | None
+    chosen_at: dt.datetime | None
+    job_id: int | None
+    created_at: dt.datetime
+
+
+class ChooseIn(BaseModel):
+    """The candidate the clinician picks (index in the ranking, 0 = best)."""
+
+    candidate_index: Annotated[int, Field(ge=0, le=1000)]
+
+
+class JobIn(BaseModel):
+    """Queue a background job for a patient."""
+
+    kind: Literal["train_model", "tune_gains", "prepare_next_session"]
+    session_id: IdField | None = None
+    params: dict[str, Any] = Field(default_factory=dict)
+
+
+class JobOut(Orm):
+    """A background job."""
+
+    id: int
+    kind: str
+    state: str
+    progress: dict[str, Any]
+    result: dict[str, Any] | None
+    error: str | None
+    params: dict[str, Any]
+    requested_by_id: int | None
+    patient_id: int | None
+    session_id: int | None
+    celery_task_id: str | None
+    cancel_requested: bool
+    created_at: dt.datetime
+    started_at: dt.datetime | None
+    finished_at: dt.datetime | None
+
+
+class AuditVerifyOut(BaseModel):
+    """Result of the audit chain check."""
+
+    ok: bool
+    n_entries: int
+    first_broken_id: int | None
+    reason: str | None
+
+
+class AuditEntryOut(Orm):
+    """One audit entry."""
+
+    id: int
+    at: dt.datetime
+    actor_kind: str
+    actor_id: int | None
+    actor_name: str
+    action: str
+    resource: str
+    resource_id: str
+    patient_id: int | None
+    ip: str
+    detail: dict[str, Any]
+    hash: str
+
+
+class ImportIn(BaseModel):
+    """A past recording (CSV of SPEC section 9) to import as training data."""
+
+    csv: Annotated[str, Field(min_length=1, max_length=20_000_000), AfterValidator(_no_nul)]
+    name: Annotated[str, Field(max_length=200), AfterValidator(_no_nul)] = ""
+    role: Literal["tuned", "empirical", "identification"]
+    reference: Reference | None = None
+    session_id: IdField | None = None
+
+
+class HealthOut(BaseModel):
+    """Liveness."""
+
+    status: str
+
+
+class ReadyOut(BaseModel):
+    """Readiness: database and broker."""
+
+    status: str
+    database: str
+    broker: str

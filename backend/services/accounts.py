@@ -1,0 +1,208 @@
+"""Clinics, users, browser sessions (login/logout with throttling) and devices."""
+
+from __future__ import annotations
+
+import datetime as dt
+import secrets
+from dataclasses import dataclass
+from functools import lru_cache
+
+from pwdlib import PasswordHash
+from sqlalchemy import delete, func, select
+from sqlalchemy.orm import Session
+
+from backend.auth import DEVICE_TOKEN_PREFIX, new_token, token_digest
+from backend.errors import (
+    ConflictError,
+    InvalidError,
+    NotFoundError,
+    ThrottledError,
+    UnauthenticatedError,
+)
+from backend.models import Clinic, Device, LoginFailure, User, WebSession, utcnow
+
+ROLES = ("admin", "clinician")
+
+
+@lru_cache(maxsize=1)
+def password_hasher() -> PasswordHash:
+    """The Argon2 hasher (pwdlib's recommended parameters)."""
+    return PasswordHash.recommended()
+
+
+@lru_cache(maxsize=1)
+def _dummy_hash() -> str:
+    # verified against for unknown usernames, so both paths cost one Argon2 verification
+    return password_hasher().hash(secrets.token_urlsafe(16))
+
+
+def create_clinic(db: Session, *, name: str) -> Clinic:
+    """Add a clinic; 409 if the name is taken."""
+    if db.scalar(select(Clinic).where(Clinic.name == name)):
+        raise ConflictError(f"a clinic named {name!r} exists")
+    clinic = Clinic(name=name)
+    db.add(clinic)
+    db.flush()
+    return clinic
+
+
+def get_clinic(db: Session, *, clinic_id: int) -> Clinic:
+    """The clinic or 404."""
+    clinic = db.get(Clinic, clinic_id)
+    if clinic is None:
+        raise NotFoundError(f"clinic {clinic_id} does not exist")
+    return clinic
+
+
+def create_user(
+    db: Session, *, username: str, password: str, role: str, clinic_id: int, full_name: str = "",
+) -> User:
+    """Add a user with an Argon2 password hash."""
+    if role not in ROLES:
+        raise InvalidError(f"role must be one of {', '.join(ROLES)}, got {role!r}")
+    if len(password) < 8:
+        raise InvalidError("password must have at least 8 characters")
+    get_clinic(db, clinic_id=clinic_id)
+    if db.scalar(select(User).where(User.username == username)):
+        raise ConflictError(f"username {username!r} is taken")
+    user = User(username=username, password_hash=password_hasher().hash(password), role=role,
+                clinic_id=clinic_id, full_name=full_name)
+    db.add(user)
+    db.flush()
+    return user
+
+
+def update_user(
+    db: Session, *, user_id: int, password: str | None = None, role: str | None = None,
+    is_active: bool | None = None, full_name: str | None = None,
+) -> User:
+    """Change a user's password, role, active flag or name; deactivation ends their sessions."""
+    user = db.get(User, user_id)
+    if user is None:
+        raise NotFoundError(f"user {user_id} does not exist")
+    if role is not None:
+        if role not in ROLES:
+            raise InvalidError(f"role must be one of {', '.join(ROLES)}, got {role!r}")
+        user.role = role
+    if password is not None:
+        if len(password) < 8:
+            raise InvalidError("password must have at least 8 characters")
+        user.password_hash = password_hasher().hash(password)
+    if full_name is not None:
+        user.full_name = full_name
+    if is_active is not None:
+        user.is_active = is_active
+    if is_active is False or password is not None:
+        db.execute(delete(WebSession).where(WebSession.user_id == user.id))
+    db.flush()
+    return user
+
+
+@dataclass(frozen=True)
+class LoginResult:
+    """A new browser session: the cookie token (only here) and its CSRF token."""
+
+    user: User
+    session_token: str
+    csrf_token: str
+    expires_at: dt.datetime
+
+
+def login(
+    db: Session, *, username: str, password: str, ip: str, max_age_s: int,
+    max_failures: int = 5, window_s: int = 900,
+) -> LoginResult:
+    """Check the password and open a session; 429 after ``max_failures`` in ``window_s``.
+
+    Failures count per username and client address, so one attacker cannot lock a user out
+    from every workstation.
+    """
+    since = utcnow() - dt.timedelta(seconds=window_s)
+    failures = db.scalar(select(func.count()).select_from(LoginFailure).where(
+        LoginFailure.username == username, LoginFailure.ip == ip, LoginFailure.at >= since)) or 0
+    if failures >= max_failures:
+        raise ThrottledError(f"too many failed logins for {username!r} from this address; "
+                        f"try again in {window_s // 60} min")
+    user = db.scalar(select(User).where(User.username == username))
+    ok = password_hasher().verify(password, user.password_hash if user else _dummy_hash())
+    if user is None or not ok or not user.is_active:
+        db.add(LoginFailure(username=username, ip=ip))
+        db.flush()
+        raise UnauthenticatedError("wrong username or password")
+    db.execute(delete(LoginFailure).where(LoginFailure.username == username,
+                                          LoginFailure.ip == ip))
+    return open_session(db, user=user, ip=ip, max_age_s=max_age_s)
+
+
+def open_session(db: Session, *, user: User, ip: str, max_age_s: int) -> LoginResult:
+    """Create a browser session for ``user`` (login, or tests and the demo)."""
+    token, csrf = new_token(), new_token()
+    expires = utcnow() + dt.timedelta(seconds=max_age_s)
+    db.add(WebSession(token_hash=token_digest(token), user_id=user.id, csrf_token=csrf, ip=ip,
+                      expires_at=expires))
+    db.flush()
+    return LoginResult(user=user, session_token=token, csrf_token=csrf, expires_at=expires)
+
+
+def logout(db: Session, *, session_token: str) -> None:
+    """End the browser session of ``session_token`` (no error if it is gone)."""
+    db.execute(delete(WebSession).where(WebSession.token_hash == token_digest(session_token)))
+
+
+def create_device(db: Session, *, name: str, clinic_id: int) -> tuple[Device, str]:
+    """Register a device; returns it and its API token (shown once, stored hashed)."""
+    get_clinic(db, clinic_id=clinic_id)
+    token = new_token(DEVICE_TOKEN_PREFIX)
+    device = Device(name=name, clinic_id=clinic_id, token_hash=token_digest(token))
+    db.add(device)
+    db.flush()
+    return device, token
+
+
+def get_device(db: Session, *, device_id: int) -> Device:
+    """The device or 404."""
+    device = db.get(Device, device_id)
+    if device is None:
+        raise NotFoundError(f"device {device_id} does not exist")
+    return device
+
+
+def revoke_device(db: Session, *, device_id: int) -> Device:
+    """Revoke a device's token: every later request with it gets 401."""
+    device = get_device(db, device_id=device_id)
+    if device.revoked_at is None:
+        device.revoked_at = utcnow()
+    db.flush()
+    return device
+
+
+def rotate_device_token(db: Session, *, device_id: int) -> tuple[Device, str]:
+    """Issue a new token for a device (the old one stops working); un-revokes it."""
+    device = get_device(db, device_id=device_id)
+    token = new_token(DEVICE_TOKEN_PREFIX)
+    device.token_hash = token_digest(token)
+    device.revoked_at = None
+    db.flush()
+    return device, token
+
+
+@dataclass(frozen=True)
+class SeedResult:
+    """What :func:`seed_clinic` created."""
+
+    clinic: Clinic
+    admin: User
+    clinician: User
+
+
+def seed_clinic(
+    db: Session, *, clinic_name: str, admin_username: str, admin_password: str,
+    clinician_username: str, clinician_password: str,
+) -> SeedResult:
+    """Create a clinic with one admin and one clinician (tests, demo, first start)."""
+    clinic = create_clinic(db, name=clinic_name)
+    admin = create_user(db, username=admin_username, password=admin_password, role="admin",
+                        clinic_id=clinic.id, full_name="Administrator")
+    clinician = create_user(db, username=clinician_username, password=clinician_password,
+                            role="clinician", clinic_id=clinic.id, full_name="Clinician")
+    return SeedResult(clinic=clinic, admin=admin, clinician=clinician)

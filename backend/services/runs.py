@@ -1,0 +1,428 @@
+"""Runs: planning by the clinician, execution by the device bridge, chunks and metrics.
+
+Life cycle: ``planned`` -> ``confirmed`` (clinician) -> ``claimed`` (bridge) -> ``running`` ->
+``ending`` (finish reported, chunks still missing) -> ``completed`` | ``stopped``; a run stopped
+before the bridge claimed it becomes ``cancelled``. A run is finished once the bridge has
+reported finish and all its chunks are stored; its metrics are computed then.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from sqlalchemy import func, select, update
+from sqlalchemy.dialects.postgresql import insert as pg_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
+from sqlalchemy.orm import Session
+
+from backend.errors import ConflictError, InvalidError, NotFoundError
+from backend.models import Run, RunChunk, TherapySession, TuningResult, utcnow
+from backend.services import recording_store as store
+from backend.services.sessions import ACTIVE_RUN_STATES, require_state
+from nmes.control import STIMULATOR_PW_LIMIT_US, RiseGains
+from nmes.metrics import pearson_corr, run_metrics
+from nmes.recordings import Recording
+from nmes.references import RUN_DURATION_S, STEP_DEG
+
+KIND_STATE = {"rho_test": "rho_tests", "identification": "identification",
+              "controlled": "controlled"}
+IDENTIFICATION_DURATION_S = {"healthy": 60.0, "sci": 40.0}
+RHO_STEP_S = 4.0
+RHO_AUTO_MAX_S = 180.0
+THETA_MIN_DEG = 10.0
+CONTROL_TS_S = 0.005
+IDENTIFICATION_TS_S = 0.02
+DEFAULT_TAU_S = 0.02
+TERMINAL = ("completed", "stopped", "cancelled")
+DEVICE_STATES = ("claimed", "running", "ending")
+CHUNK_STATES = ("claimed", "running", "ending")
+TIME_MARGIN_S = 1.0
+
+
+def get_run(db: Session, *, run_id: int, for_update: bool = False) -> Run:
+    """The run or 404 (``for_update`` locks its row on PostgreSQL)."""
+    stmt = select(Run).where(Run.id == run_id)
+    if for_update:
+        stmt = stmt.with_for_update()
+    run = db.scalar(stmt.execution_options(populate_existing=True))
+    if run is None:
+        raise NotFoundError(f"run {run_id} does not exist")
+    return run
+
+
+def list_runs(db: Session, *, session_id: int) -> list[Run]:
+    """A session's runs in planning order."""
+    return list(db.scalars(select(Run).where(Run.session_id == session_id).order_by(Run.id)))
+
+
+def _session_ready(db: Session, session: TherapySession, kind: str) -> None:
+    require_state(session, KIND_STATE[kind])
+    if session.device_id is None:
+        raise ConflictError(f"session {session.id} has no device: choose one at setup")
+    active = db.scalar(select(Run.id).where(Run.session_id == session.id,
+                                            Run.status.in_(ACTIVE_RUN_STATES)).limit(1))
+    if active:
+        raise ConflictError(f"run {active} of session {session.id} is not finished yet: stop or "
+                       "finish it before planning another", run_id=active)
+
+
+def _chosen_gains(db: Session, session: TherapySession, reference: str,
+                  tuning_result_id: int | None) -> tuple[dict[str, float], int]:
+    stmt = select(TuningResult).where(TuningResult.session_id == session.id,
+                                      TuningResult.reference == reference,
+                                      TuningResult.chosen_gains.is_not(None))
+    if tuning_result_id is not None:
+        stmt = stmt.where(TuningResult.id == tuning_result_id)
+    tr = db.scalar(stmt.order_by(TuningResult.chosen_at.desc()).limit(1))
+    if tr is None or tr.chosen_gains is None:
+        raise ConflictError(f"session {session.id} has no tuned gains chosen for the {reference} "
+                       "reference: choose a candidate, or plan the run with empirical gains")
+    return dict(tr.chosen_gains), tr.id
+
+
+def plan_run(
+    db: Session, *, session: TherapySession, kind: str, created_by_id: int | None,
+    params: Mapping[str, Any],
+) -> Run:
+    """Plan a run of ``kind`` in the step of the session that allows it.
+
+    ``params`` by kind: rho_test ``mode`` (single|auto), ``pw_us`` (single), ``pw_upper_us``;
+    identification ``seed``, ``duration_s``; controlled ``reference``, ``gains_source``,
+    ``gains`` (empirical), ``tuning_result_id`` (tuned), ``duration_s``, ``tau_s``.
+    """
+    if kind not in KIND_STATE:
+        raise InvalidError(f"kind must be one of {', '.join(KIND_STATE)}, got {kind!r}")
+    _session_ready(db, session, kind)
+    condition = session.patient.condition
+    run = Run(patient_id=session.patient_id, session_id=session.id, device_id=session.device_id,
+              kind=kind, current_ma=session.current_ma, frequency_hz=session.frequency_hz,
+              created_by_id=created_by_id, status="planned")
+    if kind == "rho_test":
+        _plan_rho_test(run, params)
+    elif kind == "identification":
+        _plan_identification(run, session, condition, params)
+    else:
+        _plan_controlled(db, run, session, condition, params)
+    db.add(run)
+    db.flush()
+    return run
+
+
+def _plan_rho_test(run: Run, params: Mapping[str, Any]) -> None:
+    mode = params.get("mode") or "single"
+    upper = float(params.get("pw_upper_us") or STIMULATOR_PW_LIMIT_US)
+    if not 0 < upper <= STIMULATOR_PW_LIMIT_US:
+        raise InvalidError(f"pw_upper_us must be in (0, {STIMULATOR_PW_LIMIT_US:g}] us")
+    run.mode, run.pw_upper_us, run.ts_s = mode, upper, IDENTIFICATION_TS_S
+    if mode == "single":
+        pw = params.get("pw_us")
+        if pw is None or not 0 < float(pw) <= upper:
+            raise InvalidError(f"a single rho step needs pw_us in (0, {upper:g}] us")
+        run.pw_us, run.duration_s = float(pw), float(params.get("duration_s") or RHO_STEP_S)
+    elif mode == "auto":
+        run.duration_s = float(params.get("duration_s") or RHO_AUTO_MAX_S)
+    else:
+        raise InvalidError(f"rho_test mode must be 'single' or 'auto', got {mode!r}")
+
+
+def _plan_identification(run: Run, session: TherapySession, condition: str,
+                         params: Mapping[str, Any]) -> None:
+    assert session.rho_min_us is not None and session.rho_max_us is not None
+    assert session.pw_upper_us is not None
+    run.role = "identification"
+    run.rho_min_us = session.rho_min_us
+    run.rho_max_us = min(session.rho_max_us, session.pw_upper_us)
+    run.pw_upper_us = session.pw_upper_us
+    run.ts_s = IDENTIFICATION_TS_S
+    run.duration_s = _duration(params, IDENTIFICATION_DURATION_S[condition])
+    seed = params.get("seed")
+    run.seed = int(seed) if seed is not None else random.SystemRandom().randrange(2**31)
+
+
+def _duration(params: Mapping[str, Any], default_s: float) -> float:
+    d = params.get("duration_s")
+    if d is None:
+        return default_s
+    if not 0 < float(d) <= 2 * default_s:
+        raise InvalidError(f"duration_s must be in (0, {2 * default_s:g}] s, got {d}")
+    return float(d)
+
+
+def _plan_controlled(db: Session, run: Run, session: TherapySession, condition: str,
+                     params: Mapping[str, Any]) -> None:
+    reference = params.get("reference")
+    if reference not in ("sine", "step"):
+        raise InvalidError("a controlled run needs reference 'sine' or 'step'")
+    source = params.get("gains_source") or "tuned"
+    if source == "tuned":
+        gains, run.tuning_result_id = _chosen_gains(db, session, reference,
+                                                    params.get("tuning_result_id"))
+    elif source == "empirical":
+        gains = params.get("gains") or {}
+        if not gains:
+            raise InvalidError("empirical gains_source needs gains {alpha1, alpha2, ks, beta}")
+    else:
+        raise InvalidError(f"gains_source must be 'tuned' or 'empirical', got {source!r}")
+    try:
+        g = RiseGains(float(gains["alpha1"]), float(gains["alpha2"]), float(gains["ks"]),
+                      float(gains["beta"]))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InvalidError(f"gains: {exc}") from None
+    run.alpha1, run.alpha2, run.ks, run.beta = g.as_tuple()
+    run.reference, run.gains_source, run.role = reference, source, source
+    assert session.pw_upper_us is not None
+    run.pw0_us, run.pw_upper_us = session.rho_min_us, session.pw_upper_us
+    run.duration_s = _duration(params, RUN_DURATION_S[condition])
+    run.ts_s = CONTROL_TS_S
+    tau = params.get("tau_s")
+    run.tau_s = DEFAULT_TAU_S if tau is None else float(tau)
+
+
+def confirm_run(db: Session, *, run: Run, user_id: int) -> Run:
+    """The clinician's confirmation: no run starts without it."""
+    if run.status != "planned":
+        raise ConflictError(f"run {run.id} is {run.status}: only a planned run can be confirmed")
+    run.status, run.confirmed_at, run.confirmed_by_id = "confirmed", utcnow(), user_id
+    db.flush()
+    return run
+
+
+def request_stop(db: Session, *, run: Run, cause: str = "browser_stop") -> Run:
+    """Stop a run: cancelled if not yet claimed, else a stop flag the bridge polls for."""
+    if run.status in ("planned", "confirmed"):
+        run.status, run.stop_cause, run.finished_at = "cancelled", cause, utcnow()
+    elif run.status in ("claimed", "running"):
+        if run.stop_requested_at is None:
+            run.stop_requested_at, run.stop_request_cause = utcnow(), cause
+    else:
+        raise ConflictError(f"run {run.id} is {run.status}: nothing to stop")
+    db.flush()
+    return run
+
+
+def plan_json(run: Run, session: TherapySession | None) -> dict[str, Any]:
+    """The plan the bridge executes (docs/device-api.md)."""
+    condition = session.patient.condition if session else "healthy"
+    gains = None
+    if run.kind == "controlled":
+        gains = {"alpha1": run.alpha1, "alpha2": run.alpha2, "ks": run.ks, "beta": run.beta}
+    return {
+        "run_id": run.id, "session_id": run.session_id, "status": run.status,
+        "condition": condition, "kind": run.kind, "reference": run.reference,
+        "gains": gains, "gains_source": run.gains_source, "pw0_us": run.pw0_us,
+        "pw_upper_us": run.pw_upper_us, "duration_s": run.duration_s,
+        "current_ma": run.current_ma, "frequency_hz": run.frequency_hz, "ts_s": run.ts_s,
+        "tau_s": run.tau_s, "resting_angle_deg": session.resting_angle_deg if session else None,
+        "seed": run.seed, "rho_min_us": run.rho_min_us, "rho_max_us": run.rho_max_us,
+        "mode": run.mode, "pw_us": run.pw_us, "theta_min_deg": THETA_MIN_DEG,
+        "theta_max_deg": STEP_DEG[condition], "max_chunk_samples": store.MAX_CHUNK_SAMPLES,
+    }
+
+
+def claim_next(db: Session, *, device_id: int) -> Run | None:
+    """Claim the oldest confirmed run of a device (or give back one it claimed, not started).
+
+    The claim is a conditional UPDATE, so two bridge processes never get the same run.
+    """
+    again = db.scalar(select(Run).where(Run.device_id == device_id, Run.status == "claimed")
+                      .order_by(Run.id).limit(1))
+    if again is not None:
+        return again
+    candidates = db.scalars(select(Run.id).where(Run.device_id == device_id,
+                                                 Run.status == "confirmed")
+                            .order_by(Run.confirmed_at, Run.id).limit(5)).all()
+    for run_id in candidates:
+        res = db.execute(update(Run).where(Run.id == run_id, Run.status == "confirmed")
+                         .values(status="claimed", claimed_at=utcnow()))
+        if res.rowcount == 1:  # type: ignore[attr-defined]
+            return get_run(db, run_id=run_id)
+    return None
+
+
+def mark_started(db: Session, *, run: Run) -> Run:
+    """The bridge started the run's loop."""
+    if run.status == "running":
+        return run
+    if run.status != "claimed":
+        raise ConflictError(f"run {run.id} is {run.status}: only a claimed run can start")
+    run.status, run.started_at = "running", utcnow()
+    db.flush()
+    return run
+
+
+def ingest_chunk(
+    db: Session, *, run: Run, seq: int, columns: Mapping[str, Sequence[float]],
+) -> tuple[bool, store.PackedChunk]:
+    """Validate and store chunk ``seq`` of a run; returns (stored, chunk).
+
+    ``stored`` is False for an identical duplicate. Raises 409 for different content at an
+    existing number, 422 for invalid content; nothing is stored then.
+    """
+    if run.status not in CHUNK_STATES:
+        raise ConflictError(f"run {run.id} is {run.status}: chunks are accepted while claimed, "
+                       "running or ending")
+    if seq < 0:
+        raise InvalidError("chunk numbers start at 0")
+    if run.status == "ending" and run.finish_report and seq >= run.finish_report["n_chunks"]:
+        raise InvalidError(f"run {run.id} was reported finished with "
+                           f"{run.finish_report['n_chunks']} chunks; chunk {seq} is beyond")
+    arrays = store.validate_columns(columns, pw_upper_us=run.pw_upper_us)
+    chunk = store.pack(arrays)
+    if run.columns is not None and run.columns != chunk.columns:
+        raise InvalidError(f"columns {chunk.columns} differ from the run's first chunk "
+                           f"{run.columns}")
+    existing = db.get(RunChunk, (run.id, seq))
+    if existing is not None:
+        return _duplicate(run, seq, existing, chunk), chunk
+    if chunk.t1_s > run.duration_s + TIME_MARGIN_S:
+        raise InvalidError(f"t_s reaches {chunk.t1_s:g} s, beyond the run's planned duration "
+                      f"{run.duration_s:g} s")
+    _check_neighbours(db, run.id, seq, chunk)
+    ins = (pg_insert if db.get_bind().dialect.name == "postgresql" else sqlite_insert)(RunChunk)
+    res = db.execute(ins.values(run_id=run.id, seq=seq, n_samples=chunk.n_samples,
+                                t0_s=chunk.t0_s, t1_s=chunk.t1_s, data=chunk.data,
+                                digest=chunk.digest, created_at=utcnow())
+                     .on_conflict_do_nothing())
+    if res.rowcount == 0:  # type: ignore[attr-defined]  # a concurrent identical upload won
+        stored = db.get(RunChunk, (run.id, seq), populate_existing=True)
+        assert stored is not None
+        return _duplicate(run, seq, stored, chunk), chunk
+    db.execute(update(Run).where(Run.id == run.id).values(
+        n_chunks=Run.n_chunks + 1, n_samples=Run.n_samples + chunk.n_samples,
+        columns=chunk.columns if run.columns is None else run.columns))
+    db.refresh(run)
+    if run.status == "ending":
+        maybe_finalize(db, run=run)
+    return True, chunk
+
+
+def _duplicate(run: Run, seq: int, existing: RunChunk, chunk: store.PackedChunk) -> bool:
+    if existing.digest != chunk.digest:
+        raise ConflictError(f"chunk {seq} of run {run.id} is already stored with different content")
+    return False
+
+
+def _check_neighbours(db: Session, run_id: int, seq: int, chunk: store.PackedChunk) -> None:
+    rows = db.execute(select(RunChunk.seq, RunChunk.t0_s, RunChunk.t1_s).where(
+        RunChunk.run_id == run_id, RunChunk.seq.in_((seq - 1, seq + 1)))).all()
+    for r in rows:
+        if r.seq == seq - 1 and not chunk.t0_s > r.t1_s:
+            raise InvalidError(f"chunk {seq} starts at t_s={chunk.t0_s:g}, not after the end of "
+                          f"chunk {seq - 1} (t_s={r.t1_s:g})")
+        if r.seq == seq + 1 and not chunk.t1_s < r.t0_s:
+            raise InvalidError(f"chunk {seq} ends at t_s={chunk.t1_s:g}, not before the start of "
+                          f"chunk {seq + 1} (t_s={r.t0_s:g})")
+
+
+def finish_run(db: Session, *, run: Run, report: dict[str, Any]) -> Run:
+    """The bridge's final report; the run finishes once every chunk is stored."""
+    if run.finish_report is not None:
+        if run.finish_report != report:
+            raise ConflictError(f"run {run.id} was already reported finished with a different "
+                                "report")
+        return run
+    if run.status not in ("claimed", "running"):
+        raise ConflictError(f"run {run.id} is {run.status}: only a claimed or running run can "
+                            "finish")
+    if report["status"] == "stopped" and not report.get("stop_cause"):
+        raise InvalidError("a stopped run needs its stop_cause")
+    if report["status"] == "completed" and report.get("stop_cause"):
+        raise InvalidError("a completed run has no stop_cause (report status 'stopped')")
+    if run.kind != "rho_test" and report.get("rho_result") is not None:
+        raise InvalidError("rho_result belongs to rho tests only")
+    if run.n_chunks > report["n_chunks"] or run.n_samples > report["n_samples"]:
+        raise InvalidError(f"the report says {report['n_chunks']} chunks / {report['n_samples']} "
+                      f"samples but {run.n_chunks} / {run.n_samples} are stored already")
+    run.finish_report = report
+    run.stop_cause = report.get("stop_cause")
+    run.stop_t_s = report.get("stop_t_s")
+    run.timing = report.get("timing")
+    run.rho_result = report.get("rho_result")
+    run.status, run.ended_at = "ending", utcnow()
+    db.flush()
+    maybe_finalize(db, run=run)
+    return run
+
+
+def missing_chunks(db: Session, *, run: Run) -> list[int]:
+    """Chunk numbers below the reported count that are not stored yet."""
+    if run.finish_report is None:
+        return []
+    have = set(db.scalars(select(RunChunk.seq).where(RunChunk.run_id == run.id)))
+    return [s for s in range(int(run.finish_report["n_chunks"])) if s not in have]
+
+
+def maybe_finalize(db: Session, *, run: Run) -> bool:
+    """Finish an ``ending`` run whose chunks are all stored: metrics, final status."""
+    report = run.finish_report
+    if run.status != "ending" or report is None:
+        return False
+    if run.n_chunks != report["n_chunks"] or missing_chunks(db, run=run):
+        return False
+    if run.n_samples != report["n_samples"]:
+        # the chunks are complete but the sample count disagrees: keep the data, say so
+        run.metrics = {"warning": f"report said {report['n_samples']} samples, "
+                                  f"{run.n_samples} stored"}
+    run.metrics = {**(run.metrics or {}), **compute_metrics(db, run=run)}
+    run.status, run.finished_at = report["status"], utcnow()
+    db.flush()
+    return True
+
+
+def compute_metrics(db: Session, *, run: Run) -> dict[str, Any]:
+    """Metrics of a run's recording: SPEC section 6 for controlled runs."""
+    if not run.columns or run.n_samples == 0:
+        return {"n_samples": 0}
+    cols = store.load_columns(db, run_id=run.id, columns=run.columns)
+    out: dict[str, Any] = {"n_samples": int(cols["t_s"].size)}
+    if run.kind in ("controlled", "imported") and run.reference in ("sine", "step"):
+        out.update(run_metrics(run.reference, cols["t_s"], cols["ref_deg"],
+                               cols["angle_deg"]).to_dict())
+    else:
+        out["duration_s"] = float(cols["t_s"][-1] - cols["t_s"][0])
+    if cols["t_s"].size > 1:
+        out["pearson_pw_angle"] = pearson_corr(cols["pw_us"], cols["angle_deg"])
+    return out
+
+
+def stop_command(run: Run) -> dict[str, Any]:
+    """What the commands long poll answers."""
+    if run.stop_requested_at is not None:
+        return {"stop": True, "cause": run.stop_request_cause,
+                "requested_at": run.stop_requested_at}
+    if run.status in TERMINAL:
+        return {"stop": True, "cause": run.stop_cause or "run_over",
+                "requested_at": run.finished_at}
+    return {"stop": False, "cause": None, "requested_at": None}
+
+
+def training_runs(db: Session, *, patient_id: int) -> list[Run]:
+    """The patient's training data (SPEC s. 2): identification runs and tuned-gain runs."""
+    return list(db.scalars(select(Run).where(
+        Run.patient_id == patient_id, Run.role.in_(("identification", "tuned")),
+        Run.status.in_(("completed", "stopped")), Run.n_samples > 0).order_by(Run.id)))
+
+
+def load_training_set(db: Session, *, patient_id: int) -> list[tuple[Run, Recording]]:
+    """Every training recording of a patient, loaded in one query."""
+    runs = training_runs(db, patient_id=patient_id)
+    cols = store.load_many(db, runs={r.id: list(r.columns or []) for r in runs})
+    return [(r, store.to_recording(cols[r.id], name=f"run-{r.id}")) for r in runs]
+
+
+def count_chunks(db: Session, *, run_id: int) -> int:
+    """Stored chunks of a run."""
+    return int(db.scalar(select(func.count()).select_from(RunChunk)
+                         .where(RunChunk.run_id == run_id)) or 0)
+
+
+def read_samples(db: Session, *, run: Run, max_points: int | None) -> dict[str, Any]:
+    """Columnar samples of a run for plotting (decimated to ``max_points``)."""
+    cols = store.load_columns(db, run_id=run.id, columns=run.columns or store.REQUIRED_COLUMNS)
+    n = int(cols["t_s"].size)
+    dec = store.decimate(cols, max_points)
+    return {"run_id": run.id, "n_samples": n, "n_points": int(dec["t_s"].size),
+            "columns": store.columnar_json(dec)}
+

@@ -1,0 +1,217 @@
+"""Device API: claim, start, chunks (idempotent, validated), finish, stop, metrics."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from typing import Any
+
+import pytest
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from backend.models import Run, RunChunk
+from tests.api.conftest import World, chunk_body
+
+
+def claim_and_start(world: World) -> dict[str, Any]:
+    dev = world.client("device")
+    r = dev.get("/api/v1/device/runs/next")
+    assert r.status_code == 200, r.text
+    plan = r.json()
+    assert plan["run_id"] == world.ids["run"]
+    assert dev.post(f"/api/v1/device/runs/{plan['run_id']}/started", json={}).status_code == 200
+    return plan
+
+
+def stored_chunks(db: Session, run_id: int) -> int:
+    db.expire_all()
+    return int(db.scalar(select(func.count()).select_from(RunChunk)
+                         .where(RunChunk.run_id == run_id)) or 0)
+
+
+def test_claim_gives_the_confirmed_run_once_then_204(world: World) -> None:
+    plan = claim_and_start(world)
+    assert plan["kind"] == "rho_test" and plan["mode"] == "single" and plan["pw_us"] == 150.0
+    assert plan["pw_upper_us"] == 300.0 and plan["current_ma"] == 80.0
+    assert world.client("device").get("/api/v1/device/runs/next").status_code == 204
+    assert world.client("other_device").get("/api/v1/device/runs/next").status_code == 204
+
+
+def test_long_poll_claims_a_run_confirmed_while_waiting(world: World, db: Session) -> None:
+    dev, clin = world.client("device"), world.client("clinician")
+    rid = world.ids["run"]
+    assert clin.post(f"/api/v1/runs/{rid}/stop").json()["status"] == "cancelled"
+    sid = world.ids["session"]
+    r = clin.post(f"/api/v1/sessions/{sid}/runs",
+                  json={"kind": "rho_test", "mode": "single", "pw_us": 120})
+    new_id = r.json()["id"]
+    result: dict[str, Any] = {}
+
+    def poll() -> None:
+        result["r"] = dev.get("/api/v1/device/runs/next", params={"wait_s": 5})
+
+    th = threading.Thread(target=poll)
+    th.start()
+    time.sleep(0.3)
+    assert clin.post(f"/api/v1/runs/{new_id}/confirm").status_code == 200
+    th.join(10)
+    assert result["r"].status_code == 200 and result["r"].json()["run_id"] == new_id
+
+
+def test_chunks_finish_and_metrics(world: World, db: Session) -> None:
+    plan = claim_and_start(world)
+    rid, dev = plan["run_id"], world.client("device")
+    for seq in range(3):
+        r = dev.put(f"/api/v1/device/runs/{rid}/chunks/{seq}", json=chunk_body(seq * 1.0, 200))
+        assert r.status_code == 201, r.text
+    finish = {"status": "completed", "n_chunks": 4, "n_samples": 800,
+              "timing": {"tick_p50_ms": 0.1, "tick_p99_ms": 0.5, "jitter_ms": 0.05,
+                         "missed_deadlines": 0},
+              "rho_result": {"rho_min_us": 120, "rho_max_us": 250, "steps": [
+                  {"pw_us": 150, "angle_deg": 18.0}], "advise_raise_current": False}}
+    r = dev.post(f"/api/v1/device/runs/{rid}/finish", json=finish)
+    assert r.status_code == 200 and r.json()["status"] == "ending"
+    assert r.json()["missing_chunks"] == [3]
+    r = dev.put(f"/api/v1/device/runs/{rid}/chunks/3", json=chunk_body(3.0, 200))
+    assert r.status_code == 201
+    run = world.client("clinician").get(f"/api/v1/runs/{rid}").json()
+    assert run["status"] == "completed" and run["n_samples"] == 800
+    assert run["metrics"]["n_samples"] == 800
+    assert run["rho_result"]["rho_max_us"] == 250
+    # identical finish again: 200; a different one: 409
+    assert dev.post(f"/api/v1/device/runs/{rid}/finish", json=finish).status_code == 200
+    changed = {**finish, "n_samples": 801}
+    assert dev.post(f"/api/v1/device/runs/{rid}/finish", json=changed).status_code == 409
+    # read back exactly (float32 storage, rounded to 1e-4)
+    s = world.client("clinician").get(f"/api/v1/runs/{rid}/samples").json()
+    assert s["n_samples"] == 800 and s["columns"]["t_s"][200] == 1.0
+    assert s["columns"]["angle_deg"][5] == pytest.approx(0.05, abs=1e-4)
+    d = world.client("clinician").get(f"/api/v1/runs/{rid}/samples",
+                                      params={"max_points": 100}).json()
+    assert d["n_points"] <= 100 and d["columns"]["t_s"][-1] == s["columns"]["t_s"][-1]
+
+
+def test_chunk_upload_is_idempotent_and_conflicts_on_different_content(
+        world: World, db: Session) -> None:
+    rid = claim_and_start(world)["run_id"]
+    dev = world.client("device")
+    body = chunk_body(0.0, 100)
+    first = dev.put(f"/api/v1/device/runs/{rid}/chunks/0", json=body)
+    again = dev.put(f"/api/v1/device/runs/{rid}/chunks/0", json=body)
+    assert (first.status_code, again.status_code) == (201, 200)
+    assert again.json()["stored"] is False
+    other = chunk_body(0.0, 100, pw_us=151.0)
+    r = dev.put(f"/api/v1/device/runs/{rid}/chunks/0", json=other)
+    assert r.status_code == 409 and "different content" in r.json()["detail"]
+    assert stored_chunks(db, rid) == 1
+    assert db.get(Run, rid).n_samples == 100  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize(("mutate", "message"), [
+    (lambda b: b["angle_deg"].__setitem__(3, float("nan")), "finite"),
+    (lambda b: b["ref_deg"].__setitem__(0, float("inf")), "finite"),
+    (lambda b: b["t_s"].__setitem__(5, b["t_s"][4]), "increase"),
+    (lambda b: b["pw_us"].__setitem__(7, 301.0), "bounds"),
+    (lambda b: b["pw_us"].__setitem__(7, -1.0), "bounds"),
+    (lambda b: b["angle_deg"].pop(), "values"),
+    (lambda b: b.pop("pw_us"), "pw_us"),
+    (lambda b: b.__setitem__("extra", {"Bad Name": [0.0] * 50}), "extra column"),
+    (lambda b: b.update(chunk_body(0.0, 4001)), "4000"),
+])
+def test_invalid_chunks_are_rejected_whole(world: World, db: Session, mutate: Any,
+                                           message: str) -> None:
+    rid = claim_and_start(world)["run_id"]
+    body = chunk_body(0.0, 50)
+    mutate(body)
+    # json.dumps writes NaN/Infinity tokens, as a careless client would
+    r = world.client("device").put(f"/api/v1/device/runs/{rid}/chunks/0",
+                                   content=json.dumps(body),
+                                   headers={"Content-Type": "application/json"})
+    assert r.status_code == 422, r.text
+    assert message in r.text
+    assert stored_chunks(db, rid) == 0
+
+
+def test_chunk_time_must_follow_the_neighbours(world: World, db: Session) -> None:
+    rid = claim_and_start(world)["run_id"]
+    dev = world.client("device")
+    assert dev.put(f"/api/v1/device/runs/{rid}/chunks/1", json=chunk_body(1.0, 10)).status_code \
+        == 201
+    r = dev.put(f"/api/v1/device/runs/{rid}/chunks/2", json=chunk_body(0.5, 10))
+    assert r.status_code == 422 and "not after the end of chunk 1" in r.json()["detail"]
+    r = dev.put(f"/api/v1/device/runs/{rid}/chunks/0", json=chunk_body(0.99, 10))
+    assert r.status_code == 422 and "not before the start of chunk 1" in r.json()["detail"]
+    assert stored_chunks(db, rid) == 1
+
+
+def test_malformed_and_oversize_bodies(world: World, db: Session) -> None:
+    rid = claim_and_start(world)["run_id"]
+    dev = world.client("device")
+    r = dev.put(f"/api/v1/device/runs/{rid}/chunks/0", content=b'{"t_s": [0.0,',
+                headers={"Content-Type": "application/json"})
+    assert r.status_code == 422 and "JSON" in r.text
+    r = dev.put(f"/api/v1/device/runs/{rid}/chunks/0", content=b"NaN" * 10,
+                headers={"Content-Type": "application/json"})
+    assert r.status_code == 422
+    huge = b'{"t_s": [' + b"0.0," * 700_000 + b"0.0]}"
+    r = dev.put(f"/api/v1/device/runs/{rid}/chunks/0", content=huge,
+                headers={"Content-Type": "application/json"})
+    assert r.status_code == 413 and "larger than" in r.json()["detail"]
+    assert stored_chunks(db, rid) == 0
+
+
+def test_chunks_refused_before_claim_and_after_finish(world: World) -> None:
+    rid, dev = world.ids["run"], world.client("device")
+    r = dev.put(f"/api/v1/device/runs/{rid}/chunks/0", json=chunk_body(0.0, 10))
+    assert r.status_code == 409 and "confirmed" in r.json()["detail"]
+    claim_and_start(world)
+    dev.put(f"/api/v1/device/runs/{rid}/chunks/0", json=chunk_body(0.0, 10))
+    fin = {"status": "stopped", "stop_cause": "patient_button", "stop_t_s": 0.05,
+           "n_chunks": 1, "n_samples": 10}
+    assert dev.post(f"/api/v1/device/runs/{rid}/finish", json=fin).json()["status"] == "stopped"
+    r = dev.put(f"/api/v1/device/runs/{rid}/chunks/1", json=chunk_body(1.0, 10))
+    assert r.status_code == 409
+
+
+def test_stopped_finish_needs_a_cause(world: World) -> None:
+    rid = claim_and_start(world)["run_id"]
+    r = world.client("device").post(f"/api/v1/device/runs/{rid}/finish",
+                                    json={"status": "stopped", "n_chunks": 0, "n_samples": 0})
+    assert r.status_code == 422 and "stop_cause" in r.json()["detail"]
+
+
+def test_browser_stop_reaches_the_long_poll_quickly(world: World) -> None:
+    rid = claim_and_start(world)["run_id"]
+    dev = world.client("device")
+    idle = dev.get(f"/api/v1/device/runs/{rid}/commands", params={"wait_s": 0})
+    assert idle.json() == {"stop": False, "cause": None, "requested_at": None}
+    result: dict[str, Any] = {}
+
+    def poll() -> None:
+        r = dev.get(f"/api/v1/device/runs/{rid}/commands", params={"wait_s": 10})
+        result["r"], result["t"] = r, time.monotonic()
+
+    th = threading.Thread(target=poll)
+    th.start()
+    time.sleep(0.3)
+    t_stop = time.monotonic()
+    assert world.client("clinician").post(f"/api/v1/runs/{rid}/stop").status_code == 200
+    th.join(10)
+    assert result["r"].json()["stop"] is True and result["r"].json()["cause"] == "browser_stop"
+    # not a timing assertion: only that it answered long before the 10 s poll ran out
+    assert result["t"] - t_stop < 5.0
+
+
+def test_device_cannot_touch_another_devices_run(world: World) -> None:
+    rid = world.ids["run"]
+    r = world.client("other_device").get(f"/api/v1/device/runs/{rid}")
+    assert r.status_code == 403 and "not planned for this device" in r.json()["detail"]
+
+
+def test_revoked_token_is_refused(world: World) -> None:
+    admin = world.client("admin")
+    assert admin.post(f"/api/v1/devices/{world.ids['device']}/revoke").status_code == 200
+    r = world.client("device").post("/api/v1/device/heartbeat", json={})
+    assert r.status_code == 401 and "revoked" in r.json()["detail"]
