@@ -10,14 +10,22 @@ goes to 0 in that same tick, then the stimulator's stop() is called.
 
 A tick whose work ends after the next deadline misses it; the runner then takes the sample
 whose slot it is in (skipping the ones it overran) rather than running behind.
+
+Python's cyclic garbage collector stops every thread while it scans; in a process with a web
+client and a database driver loaded a full collection takes hundreds of ms (measured: 0.53 s),
+i.e. a hundred missed ticks. The runner therefore collects once before the first tick and
+keeps automatic collection off for the run (reference counting still frees everything that
+is not cyclic); it is switched back on when the run ends.
 """
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
@@ -122,11 +130,14 @@ class Runner:
     signal : external stop requests (browser stop, Ctrl-C); one is created if not given.
     link : last contact with the backend; None for runs without a backend (link rule off).
     on_sample : optional hook after every sample (live view, tests); it runs inside the tick.
+    pause_gc : collect garbage before the run and switch the automatic collector off during it
+        (on by default; a simulated clock does not need it).
     """
 
     def __init__(self, device: Device, clock: Clock, *, config: SafetyConfig | None = None,
                  signal: StopSignal | None = None, link: LinkMonitor | None = None,
-                 on_sample: SampleHook | None = None) -> None:
+                 on_sample: SampleHook | None = None, pause_gc: bool = True) -> None:
+        self.pause_gc = pause_gc
         self.device = device
         self.clock = clock
         self.config = config or SafetyConfig()
@@ -148,7 +159,8 @@ class Runner:
         self.stimulator.arm(pw_upper_us=plan.pw_upper_us, current_ma=plan.current_ma,
                             frequency_hz=plan.frequency_hz)
         try:
-            return self._loop(plan, program, monitor, sink)
+            with _gc_paused(self.pause_gc):
+                return self._loop(plan, program, monitor, sink)
         finally:
             self.stimulator.stop()
 
@@ -224,6 +236,20 @@ class Runner:
             run_id=plan.run_id, status="stopped" if cause else "completed",
             stop_cause=cause.value if cause else None, stop_t_s=t if cause else None,
             n_samples=n_recorded, timing=timing, rho_result=rho, stop_latency_s=latency)
+
+
+@contextmanager
+def _gc_paused(enabled: bool) -> Iterator[None]:
+    """Collect now, then keep the cyclic collector off until the block ends."""
+    if not enabled or not gc.isenabled():
+        yield
+        return
+    gc.collect()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.enable()
 
 
 def _extras_of(program: RunProgram) -> Callable[[], dict[str, float]]:

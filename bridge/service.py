@@ -20,6 +20,7 @@ from bridge.clock import Clock, MonotonicClock
 from bridge.drivers import Device
 from bridge.journal import DEFAULT_CHUNK_SAMPLES, ChunkBuffer, Journal, JournalWriter
 from bridge.plan import RunPlan
+from bridge.realtime import is_realtime, set_realtime
 from bridge.runner import Runner, RunOutcome, SampleHook
 from bridge.safety import LinkMonitor, PlanRefusedError, SafetyConfig, StopCause, StopSignal
 from bridge.uploader import Uploader, backoff_delay_s
@@ -87,6 +88,8 @@ class _CommandPoller(threading.Thread):
         self.done = threading.Event()
 
     def run(self) -> None:
+        if is_realtime():  # inherited from the control thread: this one only waits for I/O
+            set_realtime(None)
         while not self.done.is_set():
             try:
                 resp = self.client.commands(self.run_id, self.wait_s)

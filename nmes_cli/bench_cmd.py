@@ -16,6 +16,7 @@ DEFAULT_TARGET = "tuning"
 TARGETS: dict[str, str] = {
     # name: "module:function"
     "core": "nmes_cli.bench_core:run",
+    "bridge": "nmes_cli.bench_bridge:run",
 }
 
 
@@ -27,6 +28,7 @@ def register(sub: Any) -> None:
                         f"(default {DEFAULT_TARGET})")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--repeats", type=int, default=5, help="runs per measurement (median)")
+    p.add_argument("--duration-s", type=float, default=None, help="soak length (bridge)")
     p.set_defaults(func=run)
 
 

@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "nmes_cli.bench_cmd",
     "nmes_cli.tune_cmd",
     "nmes_cli.demo_cmd",
+    "nmes_cli.bridge_cmd",
 ]
 
 

@@ -94,7 +94,7 @@ class Rig:
         plan = RunPlan.from_json(plan_json, config)
         device = Device(self.sim, self.goniometer or self.sim, self.button)
         runner = Runner(device, self.clock, config=config, signal=self.signal, link=link,
-                        on_sample=on_sample)
+                        on_sample=on_sample, pause_gc=False)
         self.runner = runner
         writer = JournalWriter(self.journal)
         self.journal.open_run(plan.run_id, plan_json)
