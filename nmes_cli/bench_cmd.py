@@ -16,6 +16,7 @@ DEFAULT_TARGET = "tuning"
 TARGETS: dict[str, str] = {
     # name: "module:function"
     "core": "nmes_cli.bench_core:run",
+    "tuning": "nmes_cli.bench_tuning:run",
     "bridge": "nmes_cli.bench_bridge:run",
 }
 
