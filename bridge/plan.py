@@ -194,6 +194,7 @@ class RhoTestSequence:
         self.done = False
         self.capped = False
         self.step_index = 0
+        self._sample_step = 0
         self._step: StepTest | None = None
         self._phase_t0 = 0.0
         self._t: list[float] = []
@@ -205,16 +206,18 @@ class RhoTestSequence:
 
     def tick(self, t_s: float, angle_deg: float) -> float:
         """PW for the sample at ``t_s``: the current step's, or 0 while resting or done."""
+        self._sample_step = 0
         if self.done:
             return 0.0
         if self._step is not None:
             local = t_s - self._phase_t0
-            if local < self._step.duration_s - 1e-9:
-                self._t.append(local)
-                self._angle.append(angle_deg)
-                return self._step.tick(local, angle_deg)
-            self._end_step(t_s)
-            return 0.0
+            self._t.append(local)
+            self._angle.append(angle_deg)
+            pw = self._step.tick(local, angle_deg)
+            self._sample_step = self.step_index
+            if len(self._t) >= round(self._step.duration_s / self.ts_s):
+                self._end_step(t_s + self.ts_s)  # the step's last sample: rest from the next
+            return pw
         if self.step_index == 0 or t_s - self._phase_t0 >= self.rest_s - 1e-9:
             return self._start_step(t_s, angle_deg)
         return 0.0
@@ -231,14 +234,14 @@ class RhoTestSequence:
         self._t, self._angle = [], []
         return self.tick(t_s, angle_deg)
 
-    def _end_step(self, t_s: float) -> None:
+    def _end_step(self, rest_from_s: float) -> None:
         assert self._step is not None
         rec = Recording(t_s=np.array(self._t), ref_deg=np.zeros(len(self._t)),
                         angle_deg=np.array(self._angle), pw_us=np.full(len(self._t),
                                                                        self._step.pw_us))
         self.search.record(self._step.pw_us, angle_reached_deg(rec))
         self._step = None
-        self._phase_t0 = t_s
+        self._phase_t0 = rest_from_s
         nxt = self.search.next_pw_us()
         if nxt is None or nxt > self.pw_upper_us:  # no useless rest before the end
             self.capped = nxt is not None
@@ -246,7 +249,7 @@ class RhoTestSequence:
 
     def extras(self) -> dict[str, float]:
         """Extra columns of the current sample: ``step`` = step number, 0 while resting."""
-        return {"step": float(self.step_index if self._step is not None else 0)}
+        return {"step": float(self._sample_step)}
 
     def result(self) -> dict[str, Any]:
         """The ``rho_result`` of the finish report (rho values null when not found)."""
@@ -264,8 +267,10 @@ class RhoTestSequence:
                 tol = self.search.tolerance_deg
                 reached = any(a >= self.theta_max_deg - tol for _, a in points)
                 rho_max = res.rho_max_us if reached else None
-                advise = res.near_limit or (not reached and max(p for p, _ in points)
-                                            >= NEAR_LIMIT_FRACTION * STIMULATOR_PW_LIMIT_US)
+                # unreached theta_max: advise only if the steps got near the stimulator limit
+                # (a search cut short, or capped by a comfort bound, says nothing about it)
+                advise = res.near_limit if reached else (
+                    max(p for p, _ in points) >= NEAR_LIMIT_FRACTION * STIMULATOR_PW_LIMIT_US)
         return {"rho_min_us": rho_min, "rho_max_us": rho_max,
                 "steps": [{"pw_us": p, "angle_deg": a} for p, a in points],
                 "advise_raise_current": bool(advise)}

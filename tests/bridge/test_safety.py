@@ -204,15 +204,16 @@ def test_controlled_run_never_lasts_longer_than_planned(rig: Rig) -> None:
 
 def test_rho_search_is_cut_at_the_planned_duration(rig: Rig) -> None:
     plan = controlled_plan(kind="rho_test", mode="auto", reference=None, gains=None,
-                           pw0_us=None, ts_s=0.02, duration_s=10.0, rest_s=2.0,
+                           pw0_us=None, ts_s=0.02, duration_s=9.0, rest_s=2.0,
                            pw_upper_us=400.0)
     outcome, _ = rig.run(plan)
-    assert outcome.stop_cause == "duration_limit" and outcome.stop_t_s == pytest.approx(10.0)
-    assert rig.samples()["t_s"][-1] < 10.0 and rig.last_positive_pw_time() < 10.0
-    # step 1 (0-4 s), rest (4-6 s), step 2 cut at 10 s: only the complete step is a result
+    assert outcome.stop_cause == "duration_limit" and outcome.stop_t_s == pytest.approx(9.0)
+    assert rig.samples()["t_s"][-1] < 9.0 and rig.last_positive_pw_time() < 9.0
+    # step 1 (0-4 s), rest (4-6 s), step 2 cut at 9 s: only the complete step is a result
     samples = rig.samples()
     assert any(pw > 0 for t, pw in zip(samples["t_s"], samples["pw_us"], strict=True) if t > 6)
     assert outcome.rho_result is not None and len(outcome.rho_result["steps"]) == 1
+    assert outcome.rho_result["advise_raise_current"] is False
 
 
 def test_tracking_lost_ends_the_run_after_5_s(rig: Rig) -> None:
