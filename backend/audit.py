@@ -17,6 +17,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy import insert, select, update
+from sqlalchemy.dialects.postgresql import insert as pg_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session, sessionmaker
 
 from backend.models import AuditEntry, AuditHead, utcnow
@@ -71,10 +73,13 @@ def _content(row: dict[str, Any]) -> dict[str, Any]:
 
 
 def _lock_head(db: Session) -> tuple[int, str]:
-    locked = db.execute(update(AuditHead).where(AuditHead.id == 1)
-                        .values(last_id=AuditHead.last_id))
-    if locked.rowcount == 0:  # type: ignore[attr-defined]
-        db.execute(insert(AuditHead).values(id=1, last_id=0, last_hash=GENESIS_HASH))
+    lock = update(AuditHead).where(AuditHead.id == 1).values(last_id=AuditHead.last_id)
+    if db.execute(lock).rowcount == 0:  # type: ignore[attr-defined]
+        # the migration creates the head; this covers a database emptied by hand (tests)
+        dialect = db.get_bind().dialect.name
+        ins = (pg_insert if dialect == "postgresql" else sqlite_insert)(AuditHead)
+        db.execute(ins.values(id=1, last_id=0, last_hash=GENESIS_HASH).on_conflict_do_nothing())
+        db.execute(lock)
     head = db.execute(select(AuditHead.last_id, AuditHead.last_hash)
                       .where(AuditHead.id == 1)).one()
     return int(head.last_id), str(head.last_hash)

@@ -28,8 +28,9 @@ class LiveHub(Protocol):
     def publish(self, run_id: int, event: dict[str, Any]) -> None:
         """Send ``event`` to every subscriber of ``run_id`` (never raises)."""
 
-    def subscribe(self, run_id: int) -> AsyncIterator[dict[str, Any]]:
-        """Events of ``run_id`` from now on."""
+    def subscribe(self, run_id: int,
+                  ready: asyncio.Event | None = None) -> AsyncIterator[dict[str, Any]]:
+        """Events of ``run_id`` from now on; ``ready`` is set once subscribed."""
 
     def close(self) -> None:
         """Release connections."""
@@ -55,11 +56,14 @@ class InProcessHub:
             with contextlib.suppress(RuntimeError):  # loop closed
                 loop.call_soon_threadsafe(_put, queue, event)
 
-    async def subscribe(self, run_id: int) -> AsyncIterator[dict[str, Any]]:
+    async def subscribe(self, run_id: int,
+                        ready: asyncio.Event | None = None) -> AsyncIterator[dict[str, Any]]:
         queue: asyncio.Queue[dict[str, Any]] = asyncio.Queue(QUEUE_SIZE)
         entry = (asyncio.get_running_loop(), queue)
         with self._lock:
             self._subs.setdefault(run_id, set()).add(entry)
+        if ready is not None:
+            ready.set()
         try:
             while True:
                 yield await queue.get()
@@ -87,12 +91,15 @@ class RedisHub:
         with contextlib.suppress(redis.RedisError):
             self._client.publish(channel(run_id), json.dumps(event, default=str))
 
-    async def subscribe(self, run_id: int) -> AsyncIterator[dict[str, Any]]:
+    async def subscribe(self, run_id: int,
+                        ready: asyncio.Event | None = None) -> AsyncIterator[dict[str, Any]]:
         import redis.asyncio as aioredis
 
         client = aioredis.Redis.from_url(self._url)
         pubsub = client.pubsub()
         await pubsub.subscribe(channel(run_id))
+        if ready is not None:
+            ready.set()
         try:
             while True:
                 msg = await pubsub.get_message(ignore_subscribe_messages=True, timeout=1.0)

@@ -105,13 +105,14 @@ def live(run: RunDep, principal: UserPrincipal, db: DbSession,
     hub, run_id, first_status = request.app.state.live, run.id, run.status
 
     async def events() -> AsyncIterator[str]:
-        yield sse("status", {"type": "status", "status": first_status})
         if first_status in runs.TERMINAL:
+            yield sse("status", {"type": "status", "status": first_status})
             return
         queue: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
+        ready = asyncio.Event()
 
         async def pump() -> None:
-            async for event in hub.subscribe(run_id):
+            async for event in hub.subscribe(run_id, ready):
                 await queue.put(event)
 
         # the subscription runs in its own task: timing out a queue read is safe, timing
@@ -119,6 +120,9 @@ def live(run: RunDep, principal: UserPrincipal, db: DbSession,
         task = asyncio.create_task(pump())
         waited = 0.0
         try:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(ready.wait(), LIVE_POLL_S)
+            yield sse("status", {"type": "status", "status": first_status})
             while waited < LIVE_MAX_S:
                 try:
                     event = await asyncio.wait_for(queue.get(), LIVE_POLL_S)

@@ -28,6 +28,11 @@ def upgrade() -> None:
     sa.Column('last_hash', sa.String(length=64), nullable=False),
     sa.PrimaryKeyConstraint('id', name=op.f('pk_audit_head'))
     )
+    # the single head row of the audit chain (see backend.audit)
+    op.bulk_insert(sa.table('audit_head', sa.column('id', sa.Integer()),
+                            sa.column('last_id', sa.Integer()),
+                            sa.column('last_hash', sa.String())),
+                   [{'id': 1, 'last_id': 0, 'last_hash': '0' * 64}])
     op.create_table('audit_log',
     sa.Column('id', sa.Integer(), autoincrement=False, nullable=False),
     sa.Column('at', sa.DateTime(timezone=True), nullable=False),

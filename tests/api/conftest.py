@@ -23,7 +23,7 @@ from sqlalchemy.orm import Session
 
 from backend.app import create_app
 from backend.auth import CSRF_COOKIE, CSRF_HEADER, SESSION_COOKIE
-from backend.db import is_sqlite, normalise_url
+from backend.db import normalise_url
 from backend.models import Base, User
 from backend.services import accounts, patients, runs, sessions
 from backend.settings import Settings
@@ -88,15 +88,10 @@ def app(migrated_url: str) -> Iterator[FastAPI]:
 
 
 def _truncate(app: FastAPI) -> None:
-    engine = app.state.engine
-    tables = [t.name for t in reversed(Base.metadata.sorted_tables)]
-    with engine.begin() as conn:
-        if is_sqlite(str(engine.url)):
-            for name in tables:
-                conn.execute(text(f'DELETE FROM "{name}"'))
-        else:
-            conn.execute(text("TRUNCATE " + ", ".join(f'"{t}"' for t in tables)
-                              + " RESTART IDENTITY CASCADE"))
+    # DELETE in dependency order: much faster than TRUNCATE on PostgreSQL for tiny tables
+    with app.state.engine.begin() as conn:
+        for table in reversed(Base.metadata.sorted_tables):
+            conn.execute(table.delete())
 
 
 @pytest.fixture(autouse=True)
