@@ -5,8 +5,9 @@ rho tests (RhoSearch, 4 s steps, 60 s rest between them), 3 min rest, then a RIS
 with PW0 = rho_min, the upper bound min(1.2 rho_max + 20, 400) us and the paper's tuned step
 gains of the matching subject (H1 session v for healthy, P1 for SCI). Measured per individual:
 rho_min, rho_max, the upper bound, the PW that holds the step (mean PW from 5 to 15 s) and the
-PW drift while holding (slope of a line fitted to the PW from 5 to 15 s). At most one outlier of
-20 per quantity is allowed; the distribution is printed (run with ``-s`` to see it).
+PW drift while holding (slope of a line fitted to the PW from 5 s to the end of the run: over
+5-15 s alone the settling of the step still moves the slope by a few tenths of us/s). At most
+one outlier of 20 per quantity is allowed; the distribution is printed (run with ``-s``).
 """
 
 from __future__ import annotations
@@ -43,12 +44,13 @@ def measure(condition: str, seed: int) -> dict[str, float]:
     ctrl = RiseController(*STEP_GAINS[condition], pw0_us=rho.rho_min_us, pw_upper_us=upper)
     rec = execute(ControlledRun(ctrl, "step", condition), knee)
     hold = (rec.t_s >= HOLD_WINDOW_S[0]) & (rec.t_s < HOLD_WINDOW_S[1])
+    holding = rec.t_s >= HOLD_WINDOW_S[0]
     return {
         "rho_min_us": rho.rho_min_us,
         "rho_max_us": rho.rho_max_us,
         "upper_bound_us": upper,
         "hold_pw_us": float(np.mean(rec.pw_us[hold])),
-        "drift_us_per_s": float(np.polyfit(rec.t_s[hold], rec.pw_us[hold], 1)[0]),
+        "drift_us_per_s": float(np.polyfit(rec.t_s[holding], rec.pw_us[holding], 1)[0]),
     }
 
 
