@@ -259,7 +259,7 @@ class ModelVersion(Base):
     """A trained NARX model of a patient: metrics, opaque weights and lineage."""
 
     __tablename__ = "model_versions"
-    __table_args__ = (UniqueConstraint("patient_id", "version"),)
+    __table_args__ = (UniqueConstraint("patient_id", "version"), UniqueConstraint("job_id"))
     id: Mapped[int] = mapped_column(primary_key=True)
     patient_id: Mapped[int] = mapped_column(ForeignKey("patients.id", ondelete="RESTRICT"),
                                             index=True)
@@ -288,6 +288,7 @@ class TuningResult(Base):
     """The IGA's ranked candidates for one reference, and the gains the clinician chose."""
 
     __tablename__ = "tuning_results"
+    __table_args__ = (UniqueConstraint("job_id", "reference"),)
     id: Mapped[int] = mapped_column(primary_key=True)
     patient_id: Mapped[int] = mapped_column(ForeignKey("patients.id", ondelete="RESTRICT"),
                                             index=True)
@@ -325,6 +326,9 @@ class Job(Base):
         ForeignKey("therapy_sessions.id", ondelete="RESTRICT"))
     celery_task_id: Mapped[str | None] = mapped_column(String(200))
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
+    dedup_key: Mapped[str | None] = mapped_column(String(200), unique=True)
+    worker: Mapped[str | None] = mapped_column(String(200))
+    attempts: Mapped[int] = mapped_column(default=0)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     started_at: Mapped[dt.datetime | None] = mapped_column()
     finished_at: Mapped[dt.datetime | None] = mapped_column()
