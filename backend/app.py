@@ -16,7 +16,7 @@ from backend import audit
 from backend.db import make_engine, make_sessionmaker
 from backend.errors import DomainError
 from backend.live import make_hub
-from backend.routers import admin, auth, device, exchange, health, modeling, patients, runs
+from backend.routers import admin, auth, device, exchange, health, modeling, patients, runs, ui
 from backend.routers import sessions as sessions_router
 from backend.schemas import Problem
 from backend.settings import Settings
@@ -149,8 +149,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings, app.state.engine, app.state.sessionmaker = settings, engine, factory
     app.state.live = hub
     for module in (health, auth, admin, patients, sessions_router, runs, modeling, device,
-                   exchange):
+                   exchange, ui):
         app.include_router(module.router)
+    ui.mount_static(app)
     app.add_exception_handler(DomainError, _domain_error)
     app.add_exception_handler(IntegrityError, _integrity_error)
     app.add_exception_handler(DataError, _data_error)

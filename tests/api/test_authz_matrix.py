@@ -91,6 +91,26 @@ MATRIX: dict[tuple[str, str], frozenset[str]] = {
     ("PUT", "/api/v1/device/runs/{run_id}/chunks/{seq}"): DEVICE,
     ("POST", "/api/v1/device/runs/{run_id}/finish"): DEVICE,
     ("GET", "/api/v1/device/runs/{run_id}/commands"): DEVICE,
+    # HTML pages of the clinician UI (backend/routers/ui.py)
+    ("GET", "/"): PUBLIC,
+    ("GET", "/login"): PUBLIC,
+    ("GET", "/patients"): USERS,
+    ("GET", "/patients/new"): USERS,
+    ("GET", "/patients/{patient_id}"): CLINIC,
+    ("GET", "/patients/{patient_id}/history"): CLINIC,
+    ("GET", "/sessions/{session_id}"): CLINIC,
+    ("GET", "/sessions/{session_id}/setup"): CLINIC,
+    ("GET", "/sessions/{session_id}/motor-point"): CLINIC,
+    ("GET", "/sessions/{session_id}/rho"): CLINIC,
+    ("GET", "/sessions/{session_id}/identification"): CLINIC,
+    ("GET", "/sessions/{session_id}/tuning"): CLINIC,
+    ("GET", "/sessions/{session_id}/controlled"): CLINIC,
+    ("GET", "/sessions/{session_id}/summary"): CLINIC,
+    ("GET", "/admin"): ADMIN,
+    ("GET", "/admin/users"): ADMIN,
+    ("GET", "/admin/clinics"): ADMIN,
+    ("GET", "/admin/devices"): ADMIN,
+    ("GET", "/admin/audit"): ADMIN,
 }
 
 # bodies that pass validation where it matters (an allowed caller then reaches the service)

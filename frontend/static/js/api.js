@@ -1,0 +1,89 @@
+// The JSON API from the browser: the session cookie goes by itself, the CSRF token is copied
+// from its cookie into the X-CSRF-Token header (double submit). Errors become ApiError with the
+// server's message in words.
+
+export class ApiError extends Error {
+  constructor(status, detail) {
+    super(detail);
+    this.status = status;
+  }
+}
+
+function csrfToken() {
+  const m = document.cookie.match(/(?:^|;\s*)nmes_csrf=([^;]*)/);
+  return m ? decodeURIComponent(m[1]) : "";
+}
+
+const STATUS_WORDS = {
+  401: "You are not logged in (or the session expired)",
+  403: "Not allowed",
+  404: "Not found",
+  409: "Not possible now",
+  413: "Too large",
+  422: "Invalid input",
+  429: "Too many attempts",
+};
+
+export async function api(method, path, body) {
+  const opts = { method, headers: { Accept: "application/json" }, credentials: "same-origin" };
+  if (method !== "GET") opts.headers["X-CSRF-Token"] = csrfToken();
+  if (body !== undefined) {
+    opts.headers["Content-Type"] = "application/json";
+    opts.body = JSON.stringify(body);
+  }
+  let resp;
+  try {
+    resp = await fetch(path, opts);
+  } catch (err) {
+    throw new ApiError(0, `The server cannot be reached (${err.message}).`);
+  }
+  const text = await resp.text();
+  let data = null;
+  try { data = text ? JSON.parse(text) : null; } catch { data = null; }
+  if (!resp.ok) {
+    const detail = (data && data.detail) || text || resp.statusText;
+    const prefix = STATUS_WORDS[resp.status] || `Error ${resp.status}`;
+    throw new ApiError(resp.status, `${prefix}: ${detail}`);
+  }
+  return data;
+}
+
+export function showError(err) {
+  const box = document.getElementById("flash");
+  const msg = err instanceof Error ? err.message : String(err);
+  if (!box) { alert(msg); return; }
+  box.className = "flash error";
+  box.textContent = msg;
+  box.hidden = false;
+  box.scrollIntoView({ block: "nearest" });
+}
+
+export function showInfo(msg) {
+  const box = document.getElementById("flash");
+  if (!box) return;
+  box.className = "flash info";
+  box.textContent = msg;
+  box.hidden = false;
+}
+
+export function clearFlash() {
+  const box = document.getElementById("flash");
+  if (box) { box.hidden = true; box.textContent = ""; }
+}
+
+export function pageData(id = "page-data") {
+  const el = document.getElementById(id);
+  return el ? JSON.parse(el.textContent) : {};
+}
+
+export function fillTemplate(url, obj) {
+  return url.replace(/\{(\w+)\}/g, (_, k) => encodeURIComponent(obj && obj[k] !== undefined ? obj[k] : ""));
+}
+
+export function go(next, response) {
+  if (!next) return;
+  if (next === "reload") window.location.reload();
+  else window.location.assign(fillTemplate(next, response));
+}
+
+export const sleep = (ms) => new Promise((r) => setTimeout(r, ms));

@@ -1,0 +1,100 @@
+// Controlled runs: confirmation, live plot with STOP, metrics; the empirical comparison;
+// a rest timer between runs; closing the session starts preparing the next one.
+import { api, pageData, showError } from "./api.js";
+import { planAndRun, resumeActive } from "./runner.js";
+import "./app.js";
+
+const data = pageData();
+const $ = (id) => document.getElementById(id);
+const REST_KEY = `nmes-rest-until-${data.session_id}`;
+let restTimer = null;
+
+function restLeftS() {
+  const until = Number(sessionStorage.getItem(REST_KEY) || 0);
+  return Math.max(0, (until - Date.now()) / 1000);
+}
+
+function fmt(s) {
+  const m = Math.floor(s / 60);
+  return `${m}:${String(Math.floor(s % 60)).padStart(2, "0")}`;
+}
+
+function tickRest() {
+  const left = restLeftS();
+  const el = $("rest-timer");
+  if (left <= 0) {
+    el.textContent = "Rest over: the next run can start.";
+    el.classList.remove("active");
+    $("skip-rest").hidden = true;
+    clearInterval(restTimer);
+    restTimer = null;
+    return;
+  }
+  el.textContent = `Rest: ${fmt(left)} left`;
+  el.classList.add("active");
+  $("skip-rest").hidden = false;
+}
+
+function startRest(seconds) {
+  sessionStorage.setItem(REST_KEY, String(Date.now() + seconds * 1000));
+  if (!restTimer) restTimer = setInterval(tickRest, 250);
+  tickRest();
+}
+
+$("skip-rest").addEventListener("click", () => { sessionStorage.removeItem(REST_KEY); tickRest(); });
+
+function empiricalGains() {
+  const g = {};
+  for (const k of ["alpha1", "alpha2", "ks", "beta"]) g[k] = Number($(`emp_${k}`).value);
+  return g;
+}
+
+async function afterRun(run) {
+  if (!run) return;
+  if (["completed", "stopped"].includes(run.status)) startRest(data.rest_s);
+  // the server-rendered table and the ✓ marks follow on the next load
+  const row = document.createElement("tr");
+  const m = run.metrics || {};
+  const f = (v, nd) => (v === null || v === undefined ? "NC" : Number(v).toFixed(nd));
+  row.innerHTML = `<td>${run.id}</td><td>${run.reference}</td><td>${run.gains_source}</td><td>${run.status}${run.stop_cause ? ` (${run.stop_cause})` : ""}</td><td>${f(m.rmse_deg, 2)}</td><td>${f(m.tec_s, 1)}</td><td>${m.avstd_op_deg ? `${f(m.avstd_op_deg[0], 2)} (${f(m.avstd_op_deg[1], 2)})` : ""}</td><td><a href="/api/v1/runs/${run.id}/samples.csv" download>CSV</a></td>`;
+  const body = document.querySelector("#controlled-table tbody");
+  if (body.rows.length === 1 && body.rows[0].cells.length === 1) body.innerHTML = "";
+  body.append(row);
+  const btn = $(`run-${run.reference}-${run.gains_source}`);
+  if (btn && !btn.classList.contains("done")) { btn.classList.add("done"); btn.textContent += " ✓"; }
+}
+
+for (const btn of document.querySelectorAll(".run-btn")) {
+  btn.dataset.runControl = btn.disabled ? "" : "1";
+  btn.addEventListener("click", async () => {
+    const { reference, source } = btn.dataset;
+    const body = { kind: "controlled", reference, gains_source: source };
+    if (source === "empirical") body.gains = empiricalGains();
+    const left = restLeftS();
+    const note = left > 0 ? `The rest is not over (${fmt(left)} left).` : "";
+    try {
+      afterRun(await planAndRun(data.session_id, body, { title: `${reference} reference, ${source} gains`, note }));
+    } catch (err) { showError(err); }
+  });
+}
+
+$("close-session").addEventListener("click", async () => {
+  const btn = $("close-session");
+  if (!window.confirm("Close the session? No further run can be added to it.")) return;
+  btn.disabled = true;
+  try {
+    await api("POST", `/api/v1/sessions/${data.session_id}/close`, {});
+    const jobs = await api("GET", `/api/v1/patients/${data.patient_id}/jobs`);
+    const queued = jobs.some((j) => j.kind === "prepare_next_session" && j.session_id === data.session_id);
+    if (!queued) {
+      await api("POST", `/api/v1/patients/${data.patient_id}/jobs`, { kind: "prepare_next_session", session_id: data.session_id });
+    }
+    sessionStorage.removeItem(REST_KEY);
+    window.location.assign(`/sessions/${data.session_id}`);
+  } catch (err) { showError(err); btn.disabled = false; }
+});
+
+window.addEventListener("load", () => {
+  if (restLeftS() > 0) startRest(restLeftS());
+  resumeActive(data, "controlled run").then(afterRun).catch(showError);
+});

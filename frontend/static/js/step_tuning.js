@@ -1,0 +1,89 @@
+// Tuning: queue training and tuning jobs, follow their progress, show the ranked candidates
+// with their simulated responses, and store the clinician's pick per reference.
+import { api, pageData, showError } from "./api.js";
+import { follow } from "./jobs.js";
+import { AXES, CONFIG, COLORS } from "./plots.js";
+import "./app.js";
+
+const data = pageData();
+const $ = (id) => document.getElementById(id);
+
+function trace(c, settings) {
+  const r = c.response || c;
+  const t = r.t_s || settings.t_s;
+  return r.angle_deg && t ? { t, angle: r.angle_deg, ref: r.ref_deg || settings.ref_deg } : null;
+}
+
+function plotCandidates(tr) {
+  const el = $(`cand-plot-${tr.id}`);
+  const picked = Number(document.querySelector(`input[name=pick-${tr.id}]:checked`)?.value ?? 0);
+  const traces = [];
+  let refDone = false;
+  tr.candidates.forEach((c, i) => {
+    const tc = trace(c, tr.settings || {});
+    if (!tc) return;
+    if (!refDone && tc.ref) {
+      traces.push({ x: tc.t, y: tc.ref, name: "reference", mode: "lines", line: { dash: "dash", color: COLORS.ref } });
+      refDone = true;
+    }
+    traces.push({ x: tc.t, y: tc.angle, name: `#${i + 1}`, mode: "lines",
+                  line: { width: i === picked ? 3 : 1, color: i === picked ? COLORS.sim : undefined },
+                  opacity: i === picked ? 1 : 0.45 });
+  });
+  if (!traces.length) { el.textContent = "No simulated responses stored for these candidates."; return; }
+  window.Plotly.react(el, traces, {
+    height: 320, margin: { t: 20, b: 45, l: 60, r: 15 }, legend: { orientation: "h", y: 1.15 },
+    xaxis: { title: { text: AXES.time } }, yaxis: { title: { text: `simulated ${AXES.angle}` } },
+  }, CONFIG);
+}
+
+async function runJob(kind, params = {}) {
+  const job = await api("POST", `/api/v1/patients/${data.patient_id}/jobs`, { kind, session_id: data.session_id, params });
+  const box = document.createElement("div");
+  box.className = "job-progress";
+  box.id = `job-progress-${job.id}`;
+  $("jobs").append(box);
+  const fin = await follow(job.id, box);
+  if (fin.state !== "succeeded") throw new Error(`${kind.replaceAll("_", " ")} ${fin.state}${fin.error ? ": " + fin.error : ""}`);
+  return fin;
+}
+
+const startBtn = $("start-tuning");
+if (startBtn) {
+  startBtn.addEventListener("click", async () => {
+    startBtn.disabled = true;
+    try {
+      if (startBtn.dataset.train === "1") await runJob("train_model");
+      await runJob("tune_gains", { references: ["sine", "step"] });
+      window.location.reload();
+    } catch (err) { showError(err); startBtn.disabled = false; }
+  });
+}
+
+// a job already running when the page opened: follow it, then reload
+const running = data.jobs.filter((j) => ["queued", "running"].includes(j.state));
+
+const form = $("choose-form");
+if (form) {
+  form.addEventListener("change", (ev) => {
+    const tr = data.tuning.find((t) => ev.target.name === `pick-${t.id}`);
+    if (tr) plotCandidates(tr);
+  });
+  form.addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    const btn = $("use-gains");
+    btn.disabled = true;
+    try {
+      for (const tr of data.tuning) {
+        const picked = Number(document.querySelector(`input[name=pick-${tr.id}]:checked`)?.value ?? 0);
+        await api("POST", `/api/v1/tuning-results/${tr.id}/choose`, { candidate_index: picked });
+      }
+      await api("POST", `/api/v1/sessions/${data.session_id}/tuning/complete`, {});
+      window.location.assign(`/sessions/${data.session_id}`);
+    } catch (err) { showError(err); btn.disabled = false; }
+  });
+}
+window.addEventListener("load", () => {
+  data.tuning.forEach(plotCandidates);
+  if (running.length && startBtn) startBtn.disabled = true;
+});

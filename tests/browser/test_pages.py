@@ -1,0 +1,120 @@
+"""Server-side tests of the HTML pages (no browser): access, wizard order, content."""
+
+from __future__ import annotations
+
+import re
+
+from sqlalchemy.orm import Session
+
+from backend.models import Run, TherapySession
+from backend.services import modeling, runs, sessions
+from tests.api.conftest import World
+
+
+def test_anonymous_page_shows_the_login_form_with_401(world: World) -> None:
+    r = world.client("anon").get(f"/patients/{world.ids['patient']}")
+    assert r.status_code == 401
+    assert 'id="login-form"' in r.text
+    assert f'data-next="/patients/{world.ids["patient"]}"' in r.text
+
+
+def test_clinician_of_another_clinic_gets_403_in_words(world: World) -> None:
+    other = world.client("other_clinician")
+    for path in (f"/patients/{world.ids['patient']}",
+                 f"/patients/{world.ids['patient']}/history",
+                 f"/sessions/{world.ids['session']}/rho"):
+        r = other.get(path)
+        assert r.status_code == 403, path
+        assert "belongs to another clinic" in r.text
+        assert "text/html" in r.headers["content-type"]
+
+
+def test_patient_list_is_scoped_to_the_clinic(world: World) -> None:
+    mine = world.client("clinician").get("/patients")
+    theirs = world.client("other_clinician").get("/patients")
+    assert mine.status_code == theirs.status_code == 200
+    assert ">H1</a>" in mine.text
+    assert ">H1</a>" not in theirs.text
+    assert ">H1</a>" not in world.client("clinician").get("/patients?q=zzz").text
+
+
+def test_wizard_redirects_to_the_step_the_session_is_at(world: World) -> None:
+    client = world.client("clinician")
+    sid = world.ids["session"]  # at rho_tests
+    for slug in ("setup", "motor-point", "tuning", "controlled", "summary"):
+        r = client.get(f"/sessions/{sid}/{slug}", follow_redirects=False)
+        assert r.status_code == 303
+        assert r.headers["location"] == f"/sessions/{sid}/rho"
+    page = client.get(f"/sessions/{sid}/rho")
+    assert page.status_code == 200
+    assert 'id="rho-form"' in page.text and 'id="stop-button"' in page.text
+
+
+def test_setup_page_offers_the_condition_defaults(world: World, db: Session) -> None:
+    patient_id = world.ids["patient"]
+    client = world.client("clinician")
+    client.post(f"/api/v1/sessions/{world.ids['session']}/close", json={"abandon": True})
+    # the confirmed rho test blocks closing: cancel it first
+    client.post(f"/api/v1/runs/{world.ids['run']}/stop")
+    assert client.post(f"/api/v1/sessions/{world.ids['session']}/close",
+                       json={"abandon": True}).status_code == 200
+    r = client.patch(f"/api/v1/patients/{patient_id}", json={"condition": "sci"})
+    assert r.status_code == 200
+    new = client.post(f"/api/v1/patients/{patient_id}/sessions", json={}).json()
+    page = client.get(f"/sessions/{new['id']}")
+    assert page.url.path == f"/sessions/{new['id']}/setup"
+    current = re.search(r'id="current_ma"[^>]*value="([0-9.]+)"', page.text)
+    assert current and float(current.group(1)) == 120.0  # SCI default
+    # the motor point of the earlier session is offered on the motor point page
+    setup = {"frequency_hz": 25, "current_ma": 120, "electrode": "50x90 mm",
+             "resting_angle_deg": 0, "device_id": world.ids["device"]}
+    assert client.post(f"/api/v1/sessions/{new['id']}/setup", json=setup).status_code == 200
+    mp = client.get(f"/sessions/{new['id']}")
+    assert mp.url.path.endswith("/motor-point")
+    assert 'id="stored-spot"' in mp.text and "vastus medialis" in mp.text
+
+
+def test_history_tables_show_metrics_gains_and_models(world: World, db: Session) -> None:
+    s = db.get(TherapySession, world.ids["session"])
+    assert s is not None
+    rho_run = db.get(Run, world.ids["run"])
+    assert rho_run is not None
+    runs.request_stop(db, run=rho_run)  # the confirmed rho test is cancelled
+    sessions.set_rho(db, session=s, rho_min_us=120, rho_max_us=250)
+    run = Run(patient_id=s.patient_id, session_id=s.id, kind="controlled", role="tuned",
+              reference="sine", gains_source="tuned", alpha1=1.5, alpha2=2.5, ks=40, beta=3,
+              pw_upper_us=250, duration_s=60, ts_s=0.005, status="completed", n_samples=10,
+              metrics={"rmse_deg": 3.21, "tec_s": 60.0, "avstd_op_deg": None})
+    emp = Run(patient_id=s.patient_id, session_id=s.id, kind="controlled", role="empirical",
+              reference="sine", gains_source="empirical", alpha1=1, alpha2=2, ks=30, beta=5,
+              pw_upper_us=250, duration_s=60, ts_s=0.005, status="completed", n_samples=10,
+              metrics={"rmse_deg": 9.15, "tec_s": 41.5, "avstd_op_deg": None})
+    db.add_all([run, emp])
+    modeling.create_model_version(db, patient_id=s.patient_id, weights=b"w", run_ids=[],
+                                  metrics={"corr_pw_angle": 0.81,
+                                           "one_step": {"r2": 0.998, "mse": 0.01},
+                                           "free_run": {"r2": 0.4, "rmse_deg": 13.7},
+                                           "persistence": {"rmse_deg": 0.2}})
+    db.commit()
+    page = world.client("admin").get(f"/patients/{world.ids['patient']}/history")
+    assert page.status_code == 200
+    sine = page.text.split('id="table-sine"')[1].split("</table>")[0]
+    assert "9.15" in sine and "3.21" in sine and "41.5" in sine
+    models = page.text.split('id="table-models"')[1].split("</table>")[0]
+    assert "13.70" in models and "0.998" in models
+    assert f"/api/v1/runs/{run.id}/samples.csv" in page.text
+
+
+def test_static_files_and_plotly_are_served(world: World) -> None:
+    anon = world.client("anon")
+    assert anon.get("/static/js/runner.js").status_code == 200
+    r = anon.get("/vendor/plotly/plotly.min.js")
+    assert r.status_code == 200 and len(r.content) > 1_000_000
+
+
+def test_admin_pages_are_for_admins(world: World) -> None:
+    for path in ("/admin/users", "/admin/clinics", "/admin/devices", "/admin/audit"):
+        assert world.client("admin").get(path).status_code == 200, path
+        assert world.client("clinician").get(path).status_code == 403, path
+    audit = world.client("admin").get("/admin/audit")
+    assert 'id="verify-chain"' in audit.text
