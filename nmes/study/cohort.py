@@ -1,0 +1,121 @@
+"""The virtual cohort of the in-silico study and the paper's fixed protocol constants.
+
+The paper (Arcolezi et al. 2021, section 4) studied seven healthy volunteers and two people
+with SCI: H1-H4 came to five sessions, H5 to three, H6-H7 to two, P1-P2 to one. Every session
+compared the IGA-tuned gains with one empirical gain set, a different one per session.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from nmes.control import STIMULATOR_PW_LIMIT_US, RiseGains
+from nmes.references import Condition
+
+EMPIRICAL_GAINS: tuple[RiseGains, ...] = (
+    RiseGains(1.0, 2.0, 30.0, 5.0),
+    RiseGains(0.5, 1.0, 30.0, 1.5),
+    RiseGains(0.8, 1.2, 20.5, 2.5),
+    RiseGains(5.0, 2.0, 15.0, 3.0),
+    RiseGains(4.0, 7.0, 25.0, 8.0),
+)
+"""The paper's empirical gain sets (alpha1; alpha2; ks; beta) of sessions 1 to 5 (SPEC 3)."""
+
+REST_BETWEEN_RUNS_S = 180.0
+"""The paper's rest of about 3 min between stimulated runs."""
+
+MIN_DAYS_BETWEEN_SESSIONS = 2
+MAX_DAYS_BETWEEN_SESSIONS = 5
+"""Days between two sessions: at least 48 h as in the paper, drawn uniformly in [2, 5]."""
+
+
+@dataclass(frozen=True)
+class SubjectSpec:
+    """One virtual participant: a name as in the paper, a condition and a number of sessions.
+
+    ``seed`` is the individual: ``VirtualKnee.from_preset(condition, seed)`` is this subject.
+    """
+
+    name: str
+    condition: str
+    sessions: int
+    seed: int
+
+    def __post_init__(self) -> None:
+        if not self.name:
+            raise ValueError("a subject needs a name")
+        try:
+            Condition(self.condition)
+        except ValueError:
+            raise ValueError(f"subject {self.name}: unknown condition {self.condition!r}; "
+                             f"expected healthy or sci") from None
+        if self.sessions < 1:
+            raise ValueError(f"subject {self.name}: sessions must be at least 1, "
+                             f"got {self.sessions}")
+
+
+PAPER_SESSIONS: tuple[tuple[str, str, int], ...] = (
+    ("H1", "healthy", 5), ("H2", "healthy", 5), ("H3", "healthy", 5), ("H4", "healthy", 5),
+    ("H5", "healthy", 3), ("H6", "healthy", 2), ("H7", "healthy", 2),
+    ("P1", "sci", 1), ("P2", "sci", 1),
+)
+"""(name, condition, sessions) of the paper's participants, in the order of its tables."""
+
+QUICK_SESSIONS: tuple[tuple[str, str, int], ...] = (("H1", "healthy", 2), ("P1", "sci", 1))
+"""The ``--quick`` cohort: H1 with two sessions (first and later-session pipeline) and P1."""
+
+
+def subject_seed(study_seed: int, name: str) -> int:
+    """Seed of the virtual individual ``name`` in the study seeded ``study_seed``.
+
+    ``100 * study_seed + k`` with k the subject's position in :data:`PAPER_SESSIONS` (H1 = 1,
+    P2 = 9), so H1 of study seed 0 is ``VirtualKnee.from_preset("healthy", 1)`` whatever cohort
+    (full or quick) it is part of.
+    """
+    names = [n for n, _, _ in PAPER_SESSIONS]
+    if name not in names:
+        raise ValueError(f"unknown subject {name!r}; known: {', '.join(names)}")
+    if study_seed < 0:
+        raise ValueError(f"the study seed must be >= 0, got {study_seed}")
+    return 100 * int(study_seed) + names.index(name) + 1
+
+
+def cohort(study_seed: int = 0, *, quick: bool = False) -> list[SubjectSpec]:
+    """The paper's cohort (or the quick one) with each subject's individual seed."""
+    table = QUICK_SESSIONS if quick else PAPER_SESSIONS
+    return [SubjectSpec(name, condition, sessions, subject_seed(study_seed, name))
+            for name, condition, sessions in table]
+
+
+def empirical_gains(session_index: int) -> RiseGains:
+    """The paper's empirical gain set of a session (0-based); sessions past 5 cycle through."""
+    if session_index < 0:
+        raise ValueError(f"session_index must be >= 0, got {session_index}")
+    return EMPIRICAL_GAINS[session_index % len(EMPIRICAL_GAINS)]
+
+
+def clinician_upper_bound_us(rho_max_us: float) -> float:
+    """The upper bound of the PW a clinician would set: headroom above rho_max, at most 400 us.
+
+    15 % plus 20 us above rho_max (rounded to 1 us), as in ``nmes demo``: enough for the
+    controller to compensate fatigue, below what a clinician would allow for comfort.
+    """
+    if not (np.isfinite(rho_max_us) and rho_max_us > 0):
+        raise ValueError(f"rho_max_us must be a finite number > 0, got {rho_max_us!r}")
+    return float(min(round(rho_max_us * 1.15 + 20.0), STIMULATOR_PW_LIMIT_US))
+
+
+def session_seeds(subject_seed_value: int, session_index: int) -> dict[str, int]:
+    """Independent seeds of one session: identification schedule, training, tuning."""
+    state = np.random.SeedSequence([int(subject_seed_value), 7, int(session_index)])
+    ident, train, tune = (int(s) for s in state.generate_state(3) % (2**31 - 1))
+    return {"identification": ident, "train": train, "tune": tune}
+
+
+def days_between_sessions(subject_seed_value: int, n_sessions: int) -> list[int]:
+    """Days before each later session (n_sessions - 1 values in [2, 5]), seeded."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(subject_seed_value), 8]))
+    return [int(d) for d in rng.integers(MIN_DAYS_BETWEEN_SESSIONS,
+                                         MAX_DAYS_BETWEEN_SESSIONS + 1, max(n_sessions - 1, 0))]

@@ -1,0 +1,440 @@
+"""One simulated session of the paper's protocol, and a subject's whole history of sessions.
+
+Session k (0-based) of a virtual subject, on the knee's current day:
+
+1. rho tests (4 s steps with 60 s rests), then the clinician's upper bound
+   (:func:`~nmes.study.cohort.clinician_upper_bound_us`) and 3 min of rest;
+2. the identification run (60 s healthy, 40 s SCI) and 3 min of rest: in the first session it
+   is the model's data; in later sessions it is recorded only for the comparison of step 5
+   (``compare_current_only``) and never joins the training data;
+3. the model: session 1 trains on the identification run; later sessions retrain on ALL past
+   data selected by :func:`nmes.identification.training_set` (the identification run of
+   session 1 and every tuned-gain run, never an empirical-gain run);
+4. the IGA (``first-session`` preset in session 1, ``later-session`` after) for the sine and
+   the step reference; the clinician takes the top-ranked candidate;
+5. (later sessions, optional) a second model trained on this session's identification run
+   only, tuned the same way: the comparison the paper left as future work;
+6. four controlled runs separated by 3 min of rest, in the counterbalanced order of
+   :func:`run_order`: both references with the tuned gains and with the session's empirical
+   set. Before each tuned run, the current-only model's gains run on an exact copy of the knee
+   (same state, same noise draws): a paired counterfactual that leaves the real session as it
+   is.
+
+Every session is a plain function of its inputs and seeds: the same subject seed gives the
+same outcome, serially or in a worker process.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from nmes.control import RiseController, RiseGains
+from nmes.identification import IdentificationReport, TrainedModel, evaluate, train, training_set
+from nmes.metrics import RunMetrics, run_metrics
+from nmes.plant import VirtualKnee
+from nmes.protocols import ControlledRun, IdentificationRun, RhoResult, execute, run_rho_tests
+from nmes.recordings import Recording
+from nmes.simulation import simulate_closed_loop
+from nmes.study.cohort import (
+    REST_BETWEEN_RUNS_S,
+    SubjectSpec,
+    clinician_upper_bound_us,
+    days_between_sessions,
+    empirical_gains,
+    session_seeds,
+)
+from nmes.tuning import TuningResult, tune_iga
+
+FloatArray = npt.NDArray[np.float64]
+
+REFERENCES = ("sine", "step")
+GAIN_SETS = ("tuned", "empirical")
+
+ROLE_RHO_TEST = "rho_test"
+ROLE_IDENTIFICATION = "identification"
+ROLE_TUNED = "tuned"
+ROLE_EMPIRICAL = "empirical"
+ROLE_COMPARISON_IDENTIFICATION = "comparison_identification"
+ROLE_COMPARISON_TUNED = "comparison_tuned"
+ROLES = (ROLE_RHO_TEST, ROLE_IDENTIFICATION, ROLE_TUNED, ROLE_EMPIRICAL,
+         ROLE_COMPARISON_IDENTIFICATION, ROLE_COMPARISON_TUNED)
+"""Roles of a session's recordings. Only identification, tuned and empirical are history
+(:attr:`SessionOutcome.history`); the comparison runs exist for the study's comparison only."""
+
+KEPT_CANDIDATE_TRAJECTORIES = 3
+"""Candidates per tuning whose simulated trajectories are kept (the rest keep gains and costs):
+30 trajectories of 12,000 samples per tuning would dominate the memory of a whole study."""
+
+
+@dataclass(frozen=True)
+class SessionOptions:
+    """Choices of the study that are not fixed by the paper's protocol.
+
+    Attributes
+    ----------
+    identification_config : name (or object) passed to :func:`nmes.identification.train`.
+    compare_current_only : in later sessions, also record an identification run and evaluate
+        a model trained on it alone (the paper's future work).
+    rest_s : rest between stimulated runs (s).
+    run_s, identification_s : length of the controlled runs and of the identification run (s);
+        default the protocol's (60 s / 30 s SCI, and 60 s / 40 s). Shorter runs are for tests
+        and quick demos; the study uses the defaults.
+    """
+
+    identification_config: Any = "default"
+    compare_current_only: bool = True
+    rest_s: float = REST_BETWEEN_RUNS_S
+    run_s: float | None = None
+    identification_s: float | None = None
+
+
+@dataclass(frozen=True)
+class SessionRecording:
+    """A recording of the session with its role (see :data:`ROLES`)."""
+
+    recording: Recording
+    role: str
+
+
+@dataclass
+class RunOutcome:
+    """One controlled run: gains, the recorded run, its metrics and the model's simulation.
+
+    ``simulated_angle_deg`` is the closed-loop simulation (reference path) of the session's
+    model with the same gains, PW0 and upper bound, on the controller's time grid: the paper's
+    "simulated vs real" comparison. ``order`` is the run's position in the session (0-3);
+    counterfactual runs carry the order of the tuned run they shadow.
+    """
+
+    reference: str
+    gain_set: str
+    gains: RiseGains
+    order: int
+    recording: Recording
+    metrics: RunMetrics
+    simulated_angle_deg: FloatArray = field(repr=False)
+
+    @property
+    def simulated_rmse_deg(self) -> float:
+        """RMSE of the model's simulation against the reference (deg), NaN if it diverged."""
+        ref = self.recording.ref_deg
+        return float(np.sqrt(np.mean((self.simulated_angle_deg - ref) ** 2)))
+
+
+@dataclass
+class CurrentOnlyComparison:
+    """A model trained on this session's identification run only, and what its gains gave.
+
+    ``model.report`` is computed on the session's real tuned runs (as for the past-data
+    model); ``runs`` are the counterfactual runs of its gains on copies of the knee.
+    """
+
+    model: TrainedModel
+    tuning: dict[str, TuningResult]
+    gains: dict[str, RiseGains]
+    runs: dict[str, RunOutcome]
+
+
+@dataclass
+class SessionOutcome:
+    """Everything one simulated session produced.
+
+    Attributes
+    ----------
+    subject, condition, session_index : who and which session (0-based).
+    days_since_previous : days since the previous session (None for the first).
+    rho, pw_upper_us : rho test result and the clinician's upper bound (us).
+    recordings : every recording of the session in time order, with its role.
+    model : the model used for tuning; ``model.report`` is its report on this session's tuned
+        runs (recorded after it was trained: held out), ``fit_report`` on its training data.
+    tuning : IGA result per reference.
+    tuned_gains, empirical : the gains run per reference, and the session's empirical set.
+    runs : the four controlled runs in the order they were made.
+    comparison : the current-only model (later sessions with ``compare_current_only``).
+    elapsed_s : wall time of the session's computation (s); not part of the results.
+    """
+
+    subject: str
+    condition: str
+    session_index: int
+    days_since_previous: int | None
+    rho: RhoResult
+    pw_upper_us: float
+    recordings: list[SessionRecording]
+    model: TrainedModel
+    fit_report: IdentificationReport
+    tuning: dict[str, TuningResult]
+    tuned_gains: dict[str, RiseGains]
+    empirical: RiseGains
+    runs: list[RunOutcome]
+    comparison: CurrentOnlyComparison | None
+    elapsed_s: float = 0.0
+
+    @property
+    def label(self) -> str:
+        """The session as in the paper's tables: i, ii, iii, iv, v."""
+        return roman(self.session_index + 1)
+
+    def run(self, reference: str, gain_set: str) -> RunOutcome:
+        """The controlled run of ``reference`` with the ``gain_set`` ("tuned"/"empirical")."""
+        for r in self.runs:
+            if r.reference == reference and r.gain_set == gain_set:
+                return r
+        raise KeyError(f"no {gain_set} {reference} run in session {self.label}")
+
+    @property
+    def history(self) -> list[tuple[Recording, str]]:
+        """What the session adds to the patient's history: (recording, role) in time order.
+
+        The identification run of the first session, the tuned and the empirical runs; rho
+        tests and comparison runs are not training material. Roles are those of
+        :data:`nmes.identification.RUN_ROLES`, so :func:`~nmes.identification.training_set`
+        selects from it.
+        """
+        keep = (ROLE_IDENTIFICATION, ROLE_TUNED, ROLE_EMPIRICAL)
+        return [(r.recording, r.role) for r in self.recordings if r.role in keep]
+
+
+def roman(n: int) -> str:
+    """Lower-case roman numeral of 1 <= n < 40 (the paper's session labels)."""
+    if not 1 <= n < 40:
+        raise ValueError(f"session numbers run from 1 to 39, got {n}")
+    tens, units = divmod(n, 10)
+    ones = ["", "i", "ii", "iii", "iv", "v", "vi", "vii", "viii", "ix"]
+    return "x" * tens + ones[units]
+
+
+def run_order(session_index: int) -> list[tuple[str, str]]:
+    """The session's controlled runs as (reference, gain set), in order.
+
+    Sine first, then step, as in the paper. The gain sets are counterbalanced (ABBA): in even
+    sessions (i, iii, v) sine runs tuned then empirical and step empirical then tuned; odd
+    sessions swap both. So in every session each gain set goes first once, and for each
+    reference the first slot alternates between sessions: residual fatigue after the 3 min rest
+    favours neither gain set.
+    """
+    if session_index < 0:
+        raise ValueError(f"session_index must be >= 0, got {session_index}")
+    first, second = ("tuned", "empirical") if session_index % 2 == 0 else ("empirical", "tuned")
+    return [("sine", first), ("sine", second), ("step", second), ("step", first)]
+
+
+@contextmanager
+def single_torch_thread() -> Iterator[None]:
+    """Train with one torch thread, whatever ``nmes.identification`` would choose.
+
+    Measured on this 2-core machine shared with other work: training the default model on one
+    identification run took about 4 s with one thread and 30-65 s with two (the threads spin
+    against each other and the other processes). One thread also makes a model independent of
+    whether the study runs serially or in a worker pool (float reductions depend on the thread
+    count). ``nmes.identification.training.set_threads`` offers no way to ask for fewer threads,
+    so it is swapped for the duration.
+    """
+    import torch
+
+    from nmes.identification import training
+
+    original = training.set_threads
+    previous = torch.get_num_threads()
+    training.set_threads = lambda: torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        training.set_threads = original
+        torch.set_num_threads(previous)
+
+
+def _name(subject: str, session_index: int, role: str, reference: str | None = None) -> str:
+    parts = [subject, f"s{session_index + 1}", role] + ([reference] if reference else [])
+    return "-".join(parts)
+
+
+def _slim(result: TuningResult, keep: int = KEPT_CANDIDATE_TRAJECTORIES) -> TuningResult:
+    empty = np.empty(0)
+    cands = [c if i < keep else replace(c, angle_deg=empty, pw_us=empty)
+             for i, c in enumerate(result.candidates)]
+    return replace(result, candidates=cands)
+
+
+@dataclass
+class _Context:
+    knee: VirtualKnee
+    subject: str
+    condition: str
+    session_index: int
+    rho: RhoResult
+    pw_upper_us: float
+    options: SessionOptions
+    recordings: list[SessionRecording] = field(default_factory=list)
+
+    def record(self, recording: Recording, role: str) -> Recording:
+        self.recordings.append(SessionRecording(recording, role))
+        return recording
+
+    def controlled(self, model: TrainedModel, reference: str, gain_set: str, gains: RiseGains,
+                   order: int, *, knee: VirtualKnee | None = None,
+                   simulated_angle_deg: FloatArray | None = None) -> RunOutcome:
+        """One controlled run on ``knee`` (default: the session's knee, then a rest).
+
+        ``simulated_angle_deg`` is the model's closed-loop response to these gains when the
+        tuner has it already (its reference-path re-simulation); otherwise it is simulated.
+        """
+        on = self.knee if knee is None else knee
+        role = {"tuned": ROLE_TUNED, "empirical": ROLE_EMPIRICAL}.get(gain_set,
+                                                                       ROLE_COMPARISON_TUNED)
+        controller = RiseController(*gains.as_tuple(), pw0_us=self.rho.rho_min_us,
+                                    pw_upper_us=self.pw_upper_us)
+        rec = execute(ControlledRun(controller, reference, self.condition, self.options.run_s),
+                      on, name=_name(self.subject, self.session_index, role, reference))
+        if knee is None:
+            self.record(rec, role)
+            on.rest(self.options.rest_s)
+        if simulated_angle_deg is None:
+            simulated_angle_deg = simulate_closed_loop(
+                model.narx, gains.as_tuple(), reference, self.condition,
+                pw0_us=self.rho.rho_min_us, pw_upper_us=self.pw_upper_us,
+                duration_s=self.options.run_s).angle_deg[0]
+        return RunOutcome(reference, gain_set, gains, order, rec,
+                          run_metrics(reference, rec.t_s, rec.ref_deg, rec.angle_deg),
+                          simulated_angle_deg)
+
+
+def _tune(model: TrainedModel, ctx: _Context, preset: str, seed: int
+          ) -> dict[str, TuningResult]:
+    return {ref: _slim(tune_iga(model.narx, ref, ctx.condition, pw0_us=ctx.rho.rho_min_us,
+                                pw_upper_us=ctx.pw_upper_us, preset=preset, seed=seed + i,
+                                duration_s=ctx.options.run_s))
+            for i, ref in enumerate(REFERENCES)}
+
+
+def simulate_session(
+    knee: VirtualKnee, *, subject: str, session_index: int,
+    past_runs: Sequence[tuple[Recording, str]] = (), seed: int = 0,
+    days_since_previous: int | None = None, options: SessionOptions | None = None,
+) -> SessionOutcome:
+    """Run one session of the protocol on ``knee`` (see the module notes for the steps).
+
+    Parameters
+    ----------
+    knee : the virtual patient, already on the session's day (the caller calls
+        ``knee.next_session(days)`` between sessions); it is stimulated and rested here.
+    subject : the subject's name (recording names start with it).
+    session_index : 0 for the first session; later sessions need ``past_runs``.
+    past_runs : the patient's history, (recording, role) of every earlier session in time
+        order (concatenate :attr:`SessionOutcome.history`).
+    seed : the subject's seed; the session's seeds derive from it and ``session_index``.
+    days_since_previous : stored in the outcome.
+    options : see :class:`SessionOptions`.
+
+    Raises
+    ------
+    ValueError
+        If a later session has no past data to train on.
+    """
+    started = time.perf_counter()
+    opts = options or SessionOptions()
+    condition = knee.condition
+    seeds = session_seeds(seed, session_index)
+    first = session_index == 0
+    past = training_set(past_runs)
+    if not first and not past:
+        raise ValueError(f"{subject} session {session_index + 1}: a later session trains on "
+                         "past data, and past_runs holds no identification or tuned run")
+
+    rho, rho_recs = run_rho_tests(knee, condition)
+    ctx = _Context(knee, subject, condition, session_index, rho,
+                   clinician_upper_bound_us(rho.rho_max_us), opts)
+    for i, rec in enumerate(rho_recs):
+        rec.name = _name(subject, session_index, f"{ROLE_RHO_TEST}{i + 1}")
+        ctx.record(rec, ROLE_RHO_TEST)
+    knee.rest(opts.rest_s)
+
+    ident: Recording | None = None
+    if first or opts.compare_current_only:
+        role = ROLE_IDENTIFICATION if first else ROLE_COMPARISON_IDENTIFICATION
+        ident = execute(IdentificationRun(rho.rho_min_us, rho.rho_max_us, condition,
+                                          seeds["identification"],
+                                          duration_s=opts.identification_s), knee,
+                        name=_name(subject, session_index, role))
+        ctx.record(ident, role)
+        knee.rest(opts.rest_s)
+
+    train_recs = [ident] if first and ident is not None else past
+    with single_torch_thread():
+        model = train(train_recs, opts.identification_config, seed=seeds["train"])
+        current = (train([ident], opts.identification_config, seed=seeds["train"])
+                   if not first and ident is not None else None)
+    preset = "first-session" if first else "later-session"
+    tuning = _tune(model, ctx, preset, seeds["tune"])
+    tuned = {ref: tuning[ref].best.gains for ref in REFERENCES}
+    comparison = None
+    if current is not None:
+        cur_tuning = _tune(current, ctx, preset, seeds["tune"])
+        comparison = CurrentOnlyComparison(
+            current, cur_tuning, {ref: cur_tuning[ref].best.gains for ref in REFERENCES}, {})
+
+    emp = empirical_gains(session_index)
+    runs: list[RunOutcome] = []
+    for order, (ref, gain_set) in enumerate(run_order(session_index)):
+        if gain_set == "tuned" and comparison is not None:
+            twin = copy.deepcopy(knee)  # same state and noise draws as the real tuned run
+            comparison.runs[ref] = ctx.controlled(
+                comparison.model, ref, "current_only", comparison.gains[ref], order, knee=twin,
+                simulated_angle_deg=comparison.tuning[ref].best.angle_deg)
+        if gain_set == "tuned":
+            runs.append(ctx.controlled(model, ref, gain_set, tuned[ref], order,
+                                       simulated_angle_deg=tuning[ref].best.angle_deg))
+        else:
+            runs.append(ctx.controlled(model, ref, gain_set, emp, order))
+
+    tuned_recs = [r.recording for r in runs if r.gain_set == "tuned"]
+    with single_torch_thread():
+        model.report = evaluate(model, train_recs, tuned_recs)
+        fit_report = evaluate(model, train_recs, train_recs)
+        if comparison is not None and ident is not None:
+            comparison.model.report = evaluate(comparison.model, [ident], tuned_recs)
+    return SessionOutcome(
+        subject=subject, condition=condition, session_index=session_index,
+        days_since_previous=days_since_previous, rho=rho, pw_upper_us=ctx.pw_upper_us,
+        recordings=ctx.recordings, model=model, fit_report=fit_report, tuning=tuning,
+        tuned_gains=tuned, empirical=emp, runs=runs, comparison=comparison,
+        elapsed_s=time.perf_counter() - started,
+    )
+
+
+def simulate_subject(spec: SubjectSpec, seed: int | None = None, *,
+                     options: SessionOptions | None = None) -> list[SessionOutcome]:
+    """All sessions of one virtual subject, each at least 48 h after the previous one.
+
+    Parameters
+    ----------
+    spec : the subject (condition, number of sessions, individual seed).
+    seed : the individual's seed; default ``spec.seed``.
+    options : see :class:`SessionOptions`.
+
+    Returns
+    -------
+    The sessions in order; the history of each feeds the training data of the next.
+    """
+    individual = spec.seed if seed is None else int(seed)
+    knee = VirtualKnee.from_preset(spec.condition, individual)
+    days = days_between_sessions(individual, spec.sessions)
+    outcomes: list[SessionOutcome] = []
+    history: list[tuple[Recording, str]] = []
+    for k in range(spec.sessions):
+        gap = None if k == 0 else days[k - 1]
+        if gap is not None:
+            knee.next_session(gap)
+        outcome = simulate_session(knee, subject=spec.name, session_index=k, past_runs=history,
+                                   seed=individual, days_since_previous=gap, options=options)
+        history.extend(outcome.history)
+        outcomes.append(outcome)
+    return outcomes

@@ -1,0 +1,300 @@
+"""The study's results as plain data (JSON-ready) and as the paper's tables in Markdown.
+
+:func:`session_summary` turns a :class:`~nmes.study.session.SessionOutcome` into a dict of
+numbers; every table is rendered from such dicts (so it can be rebuilt from ``study.json``).
+Formatting follows the paper: "NC" where the leg never tracked; per subject with more than one
+session, an "Avg. (std)" row over the sessions whose value is not NC, with the population
+standard deviation (ddof = 0, which reproduces the paper's 8.62 (2.87) for H1); "(*)" instead
+of a standard deviation when only one session has a value.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+
+from nmes.control import RiseGains
+from nmes.study.session import REFERENCES, RunOutcome, SessionOutcome, run_order
+from nmes.tuning import GAIN_NAMES
+
+Summary = dict[str, Any]
+
+
+def _num(x: float | None) -> float | None:
+    """A finite float, or None (JSON has no NaN)."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def gains_dict(gains: RiseGains) -> dict[str, float]:
+    """``{alpha1, alpha2, ks, beta}`` of a gain set."""
+    return dict(zip(GAIN_NAMES, gains.as_tuple(), strict=True))
+
+
+def run_summary(run: RunOutcome) -> Summary:
+    """Metrics of one controlled run, plus the model's simulated RMSE."""
+    m = run.metrics
+    return {
+        "gains": gains_dict(run.gains), "order": run.order, "rmse_deg": _num(m.rmse_deg),
+        "tec_s": _num(m.tec_s),
+        "avstd_op_deg": list(m.avstd_op_deg) if m.avstd_op_deg is not None else None,
+        "duration_s": m.duration_s, "simulated_rmse_deg": _num(run.simulated_rmse_deg),
+        "recording": run.recording.name,
+    }
+
+
+def _report_summary(report: Any) -> Summary:
+    if report is None:
+        return {}
+    return {"one_step_r2": _num(report.one_step["r2"]),
+            "one_step_mse": _num(report.one_step["mse"]),
+            "free_run_r2": _num(report.free_run["r2"]),
+            "free_run_rmse_deg": _num(report.free_run["rmse_deg"]),
+            "persistence_rmse_deg": _num(report.persistence["rmse_deg"])}
+
+
+def session_summary(outcome: SessionOutcome) -> Summary:
+    """JSON-ready numbers of one session (what the tables and the headline are built from)."""
+    o = outcome
+    runs: dict[str, dict[str, Summary]] = {ref: {} for ref in REFERENCES}
+    for r in o.runs:
+        runs[r.reference][r.gain_set] = run_summary(r)
+    report = o.model.report
+    comparison = None
+    if o.comparison is not None:
+        c = o.comparison
+        comparison = {
+            "held_out": _report_summary(c.model.report),
+            "training_recordings": list(c.model.recording_ids),
+            "gains": {ref: gains_dict(g) for ref, g in c.gains.items()},
+            "runs": {ref: run_summary(r) for ref, r in c.runs.items()},
+        }
+    return {
+        "subject": o.subject, "condition": o.condition, "session": o.session_index + 1,
+        "label": o.label, "days_since_previous": o.days_since_previous,
+        "rho_min_us": o.rho.rho_min_us, "rho_max_us": o.rho.rho_max_us,
+        "pw_upper_us": o.pw_upper_us, "near_limit": o.rho.near_limit,
+        "run_order": [list(p) for p in run_order(o.session_index)],
+        "empirical_gains": gains_dict(o.empirical),
+        "tuned_gains": {ref: gains_dict(g) for ref, g in o.tuned_gains.items()},
+        "runs": runs,
+        "identification": {
+            "config": o.model.config.name, "train_s": o.model.train_s,
+            "training_recordings": list(o.model.recording_ids),
+            "corr_pw_angle": _num(o.fit_report.corr_pw_angle),
+            "fit": _report_summary(o.fit_report),
+            "held_out": _report_summary(report),
+        },
+        "tuning": {ref: {"preset": t.settings.get("preset"), "evaluations": t.evaluations,
+                         "best_cost": _num(t.best.cost), "elapsed_s": t.elapsed_s,
+                         "candidates": [{"gains": gains_dict(c.gains), "cost": _num(c.cost)}
+                                        for c in t.candidates]}
+                   for ref, t in o.tuning.items()},
+        "current_only": comparison,
+        "elapsed_s": o.elapsed_s,
+    }
+
+
+# --- formatting ------------------------------------------------------------------------------
+
+def fmt(x: float | None, decimals: int = 3) -> str:
+    """A value with ``decimals`` decimals, or "NC"."""
+    return "NC" if x is None else f"{x:.{decimals}f}"
+
+
+def fmt_mean_std(values: Iterable[float | None], decimals: int = 2) -> str:
+    """The paper's "mean (std)" over the non-NC values; "v (*)" for one value; "NC" for none."""
+    vals = [float(v) for v in values if v is not None]
+    if not vals:
+        return "NC"
+    if len(vals) == 1:
+        return f"{vals[0]:.{decimals}f} (*)"
+    return f"{np.mean(vals):.{decimals}f} ({np.std(vals):.{decimals}f})"
+
+
+def fmt_gains(g: dict[str, float]) -> str:
+    """"a1; a2; ks; beta" with two decimals, as in the paper's Table A.5."""
+    return "; ".join(f"{g[n]:.2f}" for n in GAIN_NAMES)
+
+
+def fmt_avstd(x: Sequence[float] | None) -> str:
+    """AvStd OP as "mean (std)" in deg, or "NC"."""
+    return "NC" if x is None else f"{x[0]:.2f} ({x[1]:.2f})"
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    """A GitHub-flavoured Markdown table."""
+    lines = ["| " + " | ".join(str(h) for h in header) + " |",
+             "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _by_subject(sessions: Sequence[Summary]) -> list[tuple[str, list[Summary]]]:
+    groups: dict[str, list[Summary]] = {}
+    for s in sessions:
+        groups.setdefault(s["subject"], []).append(s)
+    return [(name, sorted(g, key=lambda s: s["session"])) for name, g in groups.items()]
+
+
+def metric(s: Summary, reference: str, gain_set: str, key: str) -> Any:
+    """One metric of a session summary's run (None if NC or the run is missing)."""
+    run = s["runs"].get(reference, {}).get(gain_set)
+    return None if run is None else run.get(key)
+
+
+# --- the paper's tables ----------------------------------------------------------------------
+
+def tracking_rows(sessions: Sequence[Summary], reference: str) -> list[list[str]]:
+    """Rows of Table 2 (sine) or 3 (step): per session, empirical then tuned (proposed)."""
+    rows: list[list[str]] = []
+    step = reference == "step"
+    for name, group in _by_subject(sessions):
+        for s in group:
+            row = [name, s["label"]]
+            for gain_set in ("empirical", "tuned"):
+                row += [fmt(metric(s, reference, gain_set, "rmse_deg")),
+                        fmt(metric(s, reference, gain_set, "tec_s"), 0)]
+                if step:
+                    row.append(fmt_avstd(metric(s, reference, gain_set, "avstd_op_deg")))
+            rows.append(row)
+        if len(group) > 1:
+            avg = [name, "Avg. (std)"]
+            for gain_set in ("empirical", "tuned"):
+                avg += [fmt_mean_std(metric(s, reference, gain_set, "rmse_deg") for s in group),
+                        fmt_mean_std((metric(s, reference, gain_set, "tec_s") for s in group),
+                                     0)]
+                if step:
+                    avg.append("-")
+            rows.append(avg)
+    return rows
+
+
+def tracking_header(reference: str) -> list[str]:
+    """Header of the sine or step table."""
+    cols = ["RMSE (deg)", "TEC (s)"] + (["AvStd OP (deg)"] if reference == "step" else [])
+    return (["Ind.", "Sess."] + [f"Empirical {c}" for c in cols]
+            + [f"Proposed {c}" for c in cols])
+
+
+IDENTIFICATION_HEADER = [
+    "Ind.", "Sess.", "training runs", "Corr.", "R2 (fit)", "MSE (fit, deg^2)",
+    "R2 (held out)", "free-run RMSE (held out, deg)", "persistence RMSE (held out, deg)",
+]
+
+
+def identification_rows(sessions: Sequence[Summary]) -> list[list[str]]:
+    """Table 4 plus free run: Corr., R^2 and MSE on the training data, then on held-out data.
+
+    "Held out" is the session's two tuned runs, recorded after the model was trained.
+    """
+    rows = []
+    for name, group in _by_subject(sessions):
+        for s in group:
+            ident = s["identification"]
+            fit_, held = ident["fit"], ident["held_out"]
+            rows.append([name, s["label"], str(len(ident["training_recordings"])),
+                         fmt(ident["corr_pw_angle"], 4), fmt(fit_.get("one_step_r2")),
+                         fmt(fit_.get("one_step_mse")), fmt(held.get("one_step_r2")),
+                         fmt(held.get("free_run_rmse_deg"), 2),
+                         fmt(held.get("persistence_rmse_deg"), 2)])
+    return rows
+
+
+GAINS_HEADER = ["Ind.", "Sess.", "rho_min (us)", "rho_max (us)", "upper bound (us)",
+                "Sine (a1; a2; ks; beta)", "Step (a1; a2; ks; beta)", "Empirical"]
+
+
+def gains_rows(sessions: Sequence[Summary]) -> list[list[str]]:
+    """Table A.5 plus the session's PW band and empirical set."""
+    rows = []
+    for name, group in _by_subject(sessions):
+        for s in group:
+            rows.append([name, s["label"], f"{s['rho_min_us']:.0f}", f"{s['rho_max_us']:.0f}",
+                         f"{s['pw_upper_us']:.0f}", fmt_gains(s["tuned_gains"]["sine"]),
+                         fmt_gains(s["tuned_gains"]["step"]), fmt_gains(s["empirical_gains"])])
+    return rows
+
+
+COMPARISON_HEADER = [
+    "Ind.", "Sess.", "free-run RMSE past data (deg)", "free-run RMSE current only (deg)",
+    "sine RMSE past data (deg)", "sine RMSE current only (deg)",
+    "step RMSE past data (deg)", "step RMSE current only (deg)",
+]
+
+
+def comparison_rows(sessions: Sequence[Summary]) -> list[list[str]]:
+    """Past-data model vs a model of the session's identification run only (later sessions).
+
+    Free-run RMSE on the session's real tuned runs; tracking RMSE of each model's tuned gains
+    (the current-only gains run on an exact copy of the knee just before the real tuned run).
+    """
+    rows = []
+    for name, group in _by_subject(sessions):
+        for s in group:
+            cur = s.get("current_only")
+            if cur is None:
+                continue
+            row = [name, s["label"],
+                   fmt(s["identification"]["held_out"].get("free_run_rmse_deg"), 2),
+                   fmt(cur["held_out"].get("free_run_rmse_deg"), 2)]
+            for ref in REFERENCES:
+                row += [fmt(metric(s, ref, "tuned", "rmse_deg")),
+                        fmt(cur["runs"].get(ref, {}).get("rmse_deg"))]
+            rows.append(row)
+    return rows
+
+
+# --- headline --------------------------------------------------------------------------------
+
+def headline(sessions: Sequence[Summary]) -> dict[str, dict[str, Any]]:
+    """Per reference: mean RMSE over all runs of each gain set (non-NC), ratio and NC counts."""
+    out: dict[str, dict[str, Any]] = {}
+    for ref in REFERENCES:
+        d: dict[str, Any] = {}
+        for gain_set in ("empirical", "tuned"):
+            vals = [metric(s, ref, gain_set, "rmse_deg") for s in sessions
+                    if gain_set in s["runs"].get(ref, {})]
+            ok = [float(v) for v in vals if v is not None]
+            d[gain_set] = {"runs": len(vals), "nc": len(vals) - len(ok),
+                           "mean_rmse_deg": float(np.mean(ok)) if ok else None,
+                           "std_rmse_deg": float(np.std(ok)) if ok else None}
+        emp, tun = d["empirical"]["mean_rmse_deg"], d["tuned"]["mean_rmse_deg"]
+        d["ratio_tuned_to_empirical"] = tun / emp if emp and tun is not None else None
+        cur = [s["current_only"]["runs"][ref]["rmse_deg"] for s in sessions
+               if s.get("current_only") and ref in s["current_only"]["runs"]]
+        past = [metric(s, ref, "tuned", "rmse_deg") for s in sessions if s.get("current_only")]
+        d["later_sessions"] = {
+            "runs": len(cur),
+            "past_data_mean_rmse_deg": _mean(past), "current_only_mean_rmse_deg": _mean(cur),
+            "past_data_nc": sum(v is None for v in past),
+            "current_only_nc": sum(v is None for v in cur),
+        }
+        out[ref] = d
+    return out
+
+
+def _mean(values: Iterable[float | None]) -> float | None:
+    ok = [float(v) for v in values if v is not None]
+    return float(np.mean(ok)) if ok else None
+
+
+def headline_rows(h: dict[str, dict[str, Any]]) -> list[list[str]]:
+    """Rows of the headline table (one per reference)."""
+    rows = []
+    for ref, d in h.items():
+        e, t = d["empirical"], d["tuned"]
+        rows.append([ref, f"{fmt(e['mean_rmse_deg'], 2)} ({fmt(e['std_rmse_deg'], 2)})",
+                     f"{fmt(t['mean_rmse_deg'], 2)} ({fmt(t['std_rmse_deg'], 2)})",
+                     fmt(d["ratio_tuned_to_empirical"], 2), f"{e['nc']}/{e['runs']}",
+                     f"{t['nc']}/{t['runs']}"])
+    return rows
+
+
+HEADLINE_HEADER = ["reference", "empirical RMSE mean (std, deg)", "tuned RMSE mean (std, deg)",
+                   "tuned / empirical", "empirical NC", "tuned NC"]

@@ -1,0 +1,73 @@
+"""``nmes study``: the paper's experiment on a virtual cohort, with its tables and plots.
+
+Seven healthy and two SCI virtual subjects, sessions as in the paper; writes ``study.json``,
+``tables.md``, ``report.html`` and one ``subject-<name>.html`` per subject into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+
+def register(sub: Any) -> None:
+    """Add the ``study`` subcommand."""
+    p = sub.add_parser("study", help="run the paper's study on a virtual cohort")
+    p.add_argument("--quick", action="store_true",
+                   help="H1 with two sessions and P1 only (a few minutes)")
+    p.add_argument("--out", default="reports/study", help="output folder")
+    p.add_argument("--seed", type=int, default=0, help="study seed (which virtual cohort)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes (default: one per core); results do not depend on it")
+    p.add_argument("--no-compare", action="store_true",
+                   help="skip the current-session-only model of later sessions")
+    p.set_defaults(func=run)
+
+
+def _fmt(x: float | None) -> str:
+    return "NC" if x is None else f"{x:.2f}"
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the study and write its outputs."""
+    from nmes.study import SessionOptions, cohort, headline, run_study, session_summary, write_study
+    from nmes.study.session import REFERENCES
+
+    if args.seed < 0:
+        print("nmes study: --seed must be >= 0", file=sys.stderr)
+        return 2
+    subjects = cohort(args.seed, quick=args.quick)
+    options = SessionOptions(compare_current_only=not args.no_compare)
+    print(f"In-silico study, seed {args.seed}: {len(subjects)} subjects, "
+          f"{sum(s.sessions for s in subjects)} sessions")
+
+    def progress(spec: Any, sessions: list[Any]) -> None:
+        rmse = {ref: [(o.run(ref, "empirical").metrics.rmse_deg,
+                       o.run(ref, "tuned").metrics.rmse_deg) for o in sessions]
+                for ref in REFERENCES}
+        text = "; ".join(f"{ref} " + ", ".join(f"{_fmt(e)}->{_fmt(t)}" for e, t in pairs)
+                         for ref, pairs in rmse.items())
+        print(f"  {spec.name} ({spec.condition}, {len(sessions)} sessions, "
+              f"{sum(o.elapsed_s for o in sessions):.0f} s): RMSE empirical->tuned {text}",
+              flush=True)
+
+    study = run_study(subjects, workers=args.workers, options=options, progress=progress)
+    command = "nmes study" + (" --quick" if args.quick else "") + f" --seed {args.seed}"
+    meta = {"title": f"virtual cohort, seed {args.seed}" + (" (quick)" if args.quick else ""),
+            "command": command + (" --no-compare" if args.no_compare else ""),
+            "seed": args.seed, "quick": args.quick, "workers": study.workers,
+            "elapsed_s": study.elapsed_s,
+            "subjects": [{"name": s.name, "condition": s.condition, "sessions": s.sessions,
+                          "seed": s.seed} for s in subjects]}
+    paths = write_study(study.results, args.out, meta)
+    sessions = [session_summary(o) for outs in study.results.values() for o in outs]
+    for ref, d in headline(sessions).items():
+        e, t = d["empirical"], d["tuned"]
+        ratio = d["ratio_tuned_to_empirical"]
+        print(f"{ref}: mean RMSE empirical {_fmt(e['mean_rmse_deg'])} deg "
+              f"(NC {e['nc']}/{e['runs']}) -> tuned {_fmt(t['mean_rmse_deg'])} deg "
+              f"(NC {t['nc']}/{t['runs']}), ratio {_fmt(ratio)}")
+    print(f"wrote {paths['markdown']}, {paths['json']}, {paths['html']} "
+          f"({study.elapsed_s:.0f} s, {study.workers} workers)")
+    return 0
