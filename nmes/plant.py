@@ -18,8 +18,10 @@ deg relative to rest at the interface.
   fraction ``r(PW) = 1 - exp(-(PW_eff - pd0) / pdt)`` above the threshold pd0 (Ding et al. 2007),
   delayed by the electromechanical delay, filtered by first-order activation dynamics
   ``a' = (r - a) / tau_act`` and scaled by the fatigue state ``mu`` of Riener et al. (1996):
-  ``mu' = (mu_min - mu) a / T_fat + (1 - mu) (1 - a) / T_rec``. ``PW_eff = PW I / I_cal`` so a
-  current above the preset's calibration current recruits more at the same pulse width.
+  ``mu' = (mu_min - mu) a / T_fat + (1 - mu) (1 - a) / T_rec``, and by the Hill force-velocity
+  relation (less force while the quadriceps shortens, more while it lengthens: the active
+  damping of a stimulated leg). ``PW_eff = PW I / I_cal`` so a current above the preset's
+  calibration current recruits more at the same pulse width.
 
 The model integrates with a fixed step of :data:`STEP_S` (semi-implicit Euler) and a time
 accumulator: the trajectory does not depend on how the caller slices time into
