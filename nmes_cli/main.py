@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "nmes_cli.tune_cmd",
     "nmes_cli.demo_cmd",
     "nmes_cli.bridge_cmd",
+    "nmes_cli.serve_cmd",
     "nmes_cli.study_cmd",
 ]
 

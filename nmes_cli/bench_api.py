@@ -1,0 +1,226 @@
+"""``nmes bench api``: the backend's throughput on PostgreSQL, through HTTP on loopback.
+
+Measures (medians of ``--repeats`` rounds, side by side in one run):
+- chunk ingest: samples/s of concurrent ``PUT .../chunks/{seq}`` (4,000 samples a chunk,
+  4 columns) into uvicorn with the real app; target >= 200,000 samples/s;
+- read-back: ``GET /api/v1/runs/{id}/samples`` of a 12,000-sample run (full and decimated to
+  2,000 points); target <= 50 ms;
+- training set: ``load_training_set`` of a patient with five sessions (identification run +
+  ten tuned 60 s runs at 200 Hz, empirical runs excluded); target <= 300 ms.
+
+The database is ``NMES_BENCH_DATABASE_URL`` (default: a fresh ``nmes_bench`` database on the
+local PostgreSQL server). Figures are wall-clock on a shared machine: noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+DEFAULT_PG = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+CHUNK = 4000
+RUN_SAMPLES = 12_000
+
+
+def _fresh_database(base: str, name: str) -> str:
+    from sqlalchemy import create_engine, text
+    from sqlalchemy.engine import make_url
+
+    from backend.db import normalise_url
+
+    base = normalise_url(base)
+    admin = create_engine(base, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+    admin.dispose()
+    return make_url(base).set(database=name).render_as_string(hide_password=False)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _chunk_bytes(seq: int, ts_s: float = 0.005) -> bytes:
+    t0 = seq * CHUNK * ts_s
+    t = [round(t0 + k * ts_s, 6) for k in range(CHUNK)]
+    body = {"t_s": t, "ref_deg": [round(25.0 + (k % 100) * 0.1, 4) for k in range(CHUNK)],
+            "angle_deg": [round(20.0 + (k % 77) * 0.13, 4) for k in range(CHUNK)],
+            "pw_us": [float(100 + k % 150) for k in range(CHUNK)]}
+    return json.dumps(body).encode()
+
+
+def _setup(url: str) -> dict[str, Any]:
+    from backend.db import make_engine, make_sessionmaker
+    from backend.services import accounts, patients
+    from nmes_cli.serve_cmd import migrate
+
+    migrate(url)
+    factory = make_sessionmaker(make_engine(url))
+    with factory() as db:
+        seed = accounts.seed_clinic(db, clinic_name="Bench clinic", admin_username="admin",
+                                    admin_password="bench-password",
+                                    clinician_username="clin", clinician_password="bench-pw-1")
+        device, token = accounts.create_device(db, name="bench bridge", clinic_id=seed.clinic.id)
+        patient = patients.create_patient(db, clinic_id=seed.clinic.id,
+                                          fields={"code": "B1", "condition": "healthy"})
+        login = accounts.open_session(db, user=seed.admin, ip="bench", max_age_s=3600)
+        db.commit()
+        return {"factory": factory, "device_id": device.id, "token": token,
+                "patient_id": patient.id, "cookie": login.session_token,
+                "csrf": login.csrf_token}
+
+
+def _new_runs(ctx: dict[str, Any], n: int, **fields: Any) -> list[int]:
+    from backend.models import Run
+
+    with ctx["factory"]() as db:
+        runs = [Run(patient_id=ctx["patient_id"], device_id=ctx["device_id"],
+                    kind=fields.get("kind", "controlled"), role=fields.get("role", "tuned"),
+                    reference=fields.get("reference", "sine"), pw_upper_us=400.0,
+                    duration_s=60.0, ts_s=fields.get("ts_s", 0.005), status="running")
+                for _ in range(n)]
+        db.add_all(runs)
+        db.commit()
+        return [r.id for r in runs]
+
+
+def _start_server(url: str, port: int, workers: int) -> subprocess.Popen[bytes]:
+    env = {**os.environ, "DATABASE_URL": url, "NMES_ENV": "development"}
+    env.pop("REDIS_URL", None)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "uvicorn", "backend.app:create_app", "--factory", "--host",
+         "127.0.0.1", "--port", str(port), "--workers", str(workers), "--log-level", "warning",
+         "--no-access-log"], env=env)
+    import httpx
+
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).status_code == 200:
+                return proc
+        except httpx.HTTPError:
+            time.sleep(0.2)
+    proc.kill()
+    raise RuntimeError("uvicorn did not start")
+
+
+def _ingest_round(ctx: dict[str, Any], base: str, bodies: list[bytes], n_runs: int,
+                  threads: int) -> float:
+    import httpx
+
+    run_ids = _new_runs(ctx, n_runs)
+    headers = {"Authorization": f"Bearer {ctx['token']}", "Content-Type": "application/json"}
+    jobs = [(rid, seq) for rid in run_ids for seq in range(len(bodies))]
+    clients = [httpx.Client(base_url=base, headers=headers, timeout=30) for _ in range(threads)]
+
+    def upload(i: int) -> None:
+        client = clients[i % threads]
+        for rid, seq in jobs[i::threads]:
+            r = client.put(f"/api/v1/device/runs/{rid}/chunks/{seq}", content=bodies[seq])
+            if r.status_code != 201:
+                raise RuntimeError(f"chunk upload failed: {r.status_code} {r.text[:200]}")
+
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(threads) as pool:
+        list(pool.map(upload, range(threads)))
+    elapsed = time.perf_counter() - t0
+    for c in clients:
+        c.close()
+    return len(jobs) * CHUNK / elapsed
+
+
+def _read_back(ctx: dict[str, Any], base: str, repeats: int) -> tuple[float, float]:
+    import httpx
+
+    from backend.services import runs as runs_svc
+
+    rid = _new_runs(ctx, 1)[0]
+    with ctx["factory"]() as db:
+        run = runs_svc.get_run(db, run_id=rid)
+        for seq in range(RUN_SAMPLES // CHUNK):
+            runs_svc.ingest_chunk(db, run=run, seq=seq, columns=json.loads(_chunk_bytes(seq)))
+        db.commit()
+    client = httpx.Client(base_url=base, cookies={"nmes_session": ctx["cookie"]}, timeout=30)
+    full, decimated = [], []
+    for _ in range(max(repeats, 10)):
+        t0 = time.perf_counter()
+        r = client.get(f"/api/v1/runs/{rid}/samples")
+        full.append(time.perf_counter() - t0)
+        assert r.status_code == 200 and r.json()["n_samples"] == RUN_SAMPLES
+        t0 = time.perf_counter()
+        r = client.get(f"/api/v1/runs/{rid}/samples", params={"max_points": 2000})
+        decimated.append(time.perf_counter() - t0)
+    client.close()
+    return statistics.median(full) * 1e3, statistics.median(decimated) * 1e3
+
+
+def _training_set(ctx: dict[str, Any], repeats: int) -> tuple[float, int]:
+    from backend.services import runs as runs_svc
+
+    ident = _new_runs(ctx, 1, kind="identification", role="identification", reference=None,
+                      ts_s=0.02)
+    tuned = _new_runs(ctx, 10)
+    empirical = _new_runs(ctx, 10, role="empirical")
+    with ctx["factory"]() as db:
+        for rid, n in [(ident[0], 3000)] + [(r, RUN_SAMPLES) for r in tuned + empirical]:
+            run = runs_svc.get_run(db, run_id=rid)
+            for seq in range(-(-n // CHUNK)):
+                cols = json.loads(_chunk_bytes(seq, 0.02 if rid == ident[0] else 0.005))
+                if n < CHUNK * (seq + 1):
+                    cols = {k: v[: n - CHUNK * seq] for k, v in cols.items()}
+                runs_svc.ingest_chunk(db, run=run, seq=seq, columns=cols)
+            run.status = "completed"
+        db.commit()
+    times, n_samples = [], 0
+    for _ in range(max(repeats, 5)):
+        with ctx["factory"]() as db:
+            t0 = time.perf_counter()
+            data = runs_svc.load_training_set(db, patient_id=ctx["patient_id"])
+            times.append(time.perf_counter() - t0)
+            n_samples = sum(len(rec) for _, rec in data)
+    return statistics.median(times) * 1e3, n_samples
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Set up a fresh database and server, measure, tear down."""
+    base_url = os.environ.get("NMES_BENCH_DATABASE_URL") or _fresh_database(
+        os.environ.get("NMES_TEST_DATABASE_URL", DEFAULT_PG), "nmes_bench")
+    ctx = _setup(base_url)
+    port = _free_port()
+    workers = int(os.environ.get("NMES_BENCH_API_WORKERS", "2"))
+    proc = _start_server(base_url, port, workers)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        bodies = [_chunk_bytes(seq) for seq in range(RUN_SAMPLES // CHUNK)]
+        _ingest_round(ctx, base, bodies, 2, 4)  # warm-up
+        rates = [_ingest_round(ctx, base, bodies, 20, 4) for _ in range(args.repeats)]
+        full_ms, decimated_ms = _read_back(ctx, base, args.repeats)
+        train_ms, train_n = _training_set(ctx, args.repeats)
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    ingest = statistics.median(rates)
+    return {
+        "database": "postgresql" if base_url.startswith("postgres") else "sqlite",
+        "api_workers": workers,
+        "ingest_samples_per_s": round(ingest),
+        "ingest_target_met": ingest >= 200_000,
+        "readback_12k_ms": round(full_ms, 1),
+        "readback_12k_max2000_ms": round(decimated_ms, 1),
+        "readback_target_met": full_ms <= 50,
+        "training_set_ms": round(train_ms, 1),
+        "training_set_samples": train_n,
+        "training_set_target_met": train_ms <= 300,
+        "repeats": args.repeats,
+    }

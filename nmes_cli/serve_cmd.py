@@ -1,0 +1,81 @@
+"""``nmes serve`` (the API under uvicorn) and ``nmes migrate`` (Alembic on DATABASE_URL)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def register(sub: Any) -> None:
+    """Add the ``serve`` and ``migrate`` subcommands."""
+    p = sub.add_parser("serve", help="run the clinic and device API (uvicorn)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="bind address (default loopback only; 0.0.0.0 to expose)")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--workers", type=int, default=1,
+                   help="API processes (with several, use PostgreSQL and REDIS_URL)")
+    p.add_argument("--no-migrate", action="store_true",
+                   help="do not upgrade the database to the latest schema first")
+    p.add_argument("--log-level", default="info")
+    p.set_defaults(func=run_serve)
+    m = sub.add_parser("migrate", help="upgrade (or downgrade) the database schema (Alembic)")
+    m.add_argument("revision", nargs="?", default="head", help="target revision (default head)")
+    m.add_argument("--downgrade", action="store_true", help="downgrade to REVISION instead")
+    m.add_argument("--url", default=None, help="database URL (default: DATABASE_URL)")
+    m.set_defaults(func=run_migrate)
+
+
+def alembic_config(url: str) -> Any:
+    """The repository's Alembic configuration pointed at ``url``."""
+    from alembic.config import Config
+
+    cfg = Config(str(REPO_ROOT / "alembic.ini"))
+    cfg.set_main_option("script_location", str(REPO_ROOT / "migrations"))
+    cfg.set_main_option("sqlalchemy.url", url)
+    return cfg
+
+
+def migrate(url: str, revision: str = "head", *, downgrade: bool = False) -> None:
+    """Upgrade (or downgrade) the database at ``url`` to ``revision``."""
+    from alembic import command
+
+    from backend.db import make_engine
+
+    make_engine(url).dispose()  # creates the folder of an SQLite file
+    cfg = alembic_config(url)
+    (command.downgrade if downgrade else command.upgrade)(cfg, revision)
+
+
+def run_migrate(args: argparse.Namespace) -> int:
+    """``nmes migrate``."""
+    from backend.settings import Settings
+
+    try:
+        url = args.url or Settings().database_url
+    except ValueError as exc:
+        print(f"nmes migrate: {exc}", file=sys.stderr)
+        return 2
+    migrate(url, args.revision, downgrade=args.downgrade)
+    return 0
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    """``nmes serve``: migrate, then uvicorn with the app factory."""
+    import uvicorn
+
+    from backend.settings import Settings
+
+    try:
+        settings = Settings()
+    except ValueError as exc:
+        print(f"nmes serve: {exc}", file=sys.stderr)
+        return 2
+    if not args.no_migrate:
+        migrate(settings.database_url)
+    uvicorn.run("backend.app:create_app", factory=True, host=args.host, port=args.port,
+                workers=args.workers, log_level=args.log_level, proxy_headers=False)
+    return 0
