@@ -1,0 +1,77 @@
+"""``nmes identify --train A.csv [B.csv ...] --test C.csv``: train and evaluate a NARX model."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def register(sub: Any) -> None:
+    """Add the ``identify`` subcommand."""
+    p = sub.add_parser("identify", help="train a NARX model on recordings and report its "
+                                        "one-step and free-run accuracy (SPEC s. 4)")
+    p.add_argument("--train", nargs="+", required=True, metavar="CSV",
+                   help="training recordings, oldest first")
+    p.add_argument("--test", nargs="+", required=True, metavar="CSV",
+                   help="held-out recordings (newer than the training ones)")
+    p.add_argument("--config", default="default", help="paper or default (default: default)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--out", type=Path, default=None, help="write the trained model here")
+    p.add_argument("--search-hidden", type=int, default=0, metavar="N",
+                   help="random search over N hidden sizes, picked on a chronological "
+                        "validation split of the training data")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Train, evaluate, print, optionally save."""
+    from nmes.identification import CONFIGS, evaluate, search_hidden, train
+    from nmes.recordings import RecordingError, read_csv
+
+    if args.config not in CONFIGS:
+        print(f"nmes identify: unknown --config {args.config!r}; known: {', '.join(CONFIGS)}",
+              file=sys.stderr)
+        return 2
+    try:
+        train_recs = [read_csv(f) for f in args.train]
+        test_recs = [read_csv(f) for f in args.test]
+    except (OSError, RecordingError) as exc:
+        print(f"nmes identify: {exc}", file=sys.stderr)
+        return 2
+    try:
+        config = CONFIGS[args.config]
+        if args.search_hidden > 0:
+            config = search_hidden(train_recs, config, trials=args.search_hidden,
+                                   seed=args.seed)
+        model = train(train_recs, config, seed=args.seed)
+        report = evaluate(model, train_recs, test_recs)
+    except ValueError as exc:
+        print(f"nmes identify: {exc}", file=sys.stderr)
+        return 2
+    model.report = report
+    if args.out is not None:
+        args.out.write_bytes(model.to_bytes())
+    result = {"config": config.name, **report.to_dict(), "train_s": model.train_s}
+    result.pop("per_recording")
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    _print_table(result, config.hidden_units, args.out)
+    return 0
+
+
+def _print_table(r: dict[str, Any], hidden: int, out: Path | None) -> None:
+    print(f"config               {r['config']} ({hidden} hidden units)")
+    print(f"training time        {r['train_s']:.2f} s")
+    print(f"corr(PW, angle)      {r['corr_pw_angle']:.4f}   (training data)")
+    o, f, p = r["one_step"], r["free_run"], r["persistence"]
+    print(f"one step ahead       R2 {o['r2']:.4f}  RMSE {o['rmse_deg']:.3f} deg  "
+          f"MSE {o['mse']:.4f} deg^2")
+    print(f"persistence          RMSE {p['rmse_deg']:.3f} deg (theta(k-1), one step ahead)")
+    print(f"free run             R2 {f['r2']:.4f}  RMSE {f['rmse_deg']:.3f} deg")
+    if out is not None:
+        print(f"model written to     {out}")

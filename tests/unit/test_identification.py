@@ -1,0 +1,266 @@
+"""nmes.identification: datasets, training, serialisation, evaluation and ``nmes identify``."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nmes.identification import (
+    CONFIGS,
+    IdentificationConfig,
+    TrainedModel,
+    build_dataset,
+    chronological_split,
+    evaluate,
+    free_run_series,
+    train,
+    training_set,
+)
+from nmes.recordings import Recording, read_csv, write_csv
+from nmes_cli.main import main
+
+SMALL = dataclasses.replace(CONFIGS["paper"], name="small", hidden_units=8, max_epochs=4,
+                            lbfgs_iter=10)
+SMALL_FREE = dataclasses.replace(CONFIGS["default"], name="small-free", hidden_units=8,
+                                 max_epochs=3, window_samples=20, windows_per_epoch=64,
+                                 batch_windows=32)
+
+
+def rec(t_s: np.ndarray, pw_us: np.ndarray, angle_deg: np.ndarray, name: str = "") -> Recording:
+    return Recording(t_s, np.zeros_like(t_s), angle_deg, pw_us, name=name)
+
+
+def synthetic_run(seed: int, duration_s: float = 20.0, ts_s: float = 0.02,
+                  name: str = "") -> Recording:
+    """Random PW levels held 1-3 s through a saturating recruitment and a first-order lag."""
+    rng = np.random.default_rng(seed)
+    n = round(duration_s / ts_s)
+    pw = np.empty(n)
+    k = 0
+    while k < n:
+        hold = int(rng.uniform(1.0, 3.0) / ts_s)
+        pw[k:k + hold] = rng.uniform(100, 300)
+        k += hold
+    a = np.exp(-ts_s / 0.3)
+    theta = np.zeros(n)
+    for i in range(1, n):
+        drive = 45 * (1 - np.exp(-max(pw[i - 1] - 100, 0) / 120))
+        theta[i] = a * theta[i - 1] + (1 - a) * drive
+    theta += rng.normal(0, 0.05, n)
+    return rec(ts_s * np.arange(n), pw, theta, name or f"run{seed}")
+
+
+# --- datasets -------------------------------------------------------------------------------
+
+def test_regressor_lags_on_a_hand_made_recording() -> None:
+    r = rec(0.02 * np.arange(5), np.array([1., 2, 3, 4, 5]), np.array([10., 20, 30, 40, 50]))
+    cfg = IdentificationConfig(name="t", pw_lags=2, angle_lags=1)
+    ds = build_dataset([r], cfg)
+    np.testing.assert_array_equal(ds.X, [[2, 1, 20], [3, 2, 30], [4, 3, 40]])
+    np.testing.assert_array_equal(ds.y, [30, 40, 50])
+    cfg13 = IdentificationConfig(name="t", pw_lags=1, angle_lags=3)
+    ds13 = build_dataset([r], cfg13)
+    np.testing.assert_array_equal(ds13.X, [[3, 30, 20, 10], [4, 40, 30, 20]])
+    np.testing.assert_array_equal(ds13.y, [40, 50])
+
+
+@pytest.mark.parametrize("ts_s", [0.005, 0.01])
+def test_resampling_to_the_model_ts(ts_s: float) -> None:
+    t = ts_s * np.arange(round(2.0 / ts_s))
+    r = rec(t, 100 + 10 * t, 3 * t ** 2)
+    ds = build_dataset([r], IdentificationConfig(name="t"))
+    grid = 0.02 * np.arange(ds.series[0].pw_us.size)
+    assert grid[-1] == pytest.approx(t[-1] - (t[-1] % 0.02), abs=1e-9)
+    np.testing.assert_allclose(ds.series[0].pw_us, 100 + 10 * grid, atol=1e-9)
+    np.testing.assert_allclose(ds.y, 3 * grid[1:] ** 2, atol=1e-9)
+
+
+def test_coarser_recording_is_rejected() -> None:
+    r = rec(0.05 * np.arange(10), np.ones(10), np.ones(10), "coarse")
+    with pytest.raises(ValueError, match=r"coarse.*more coarsely"):
+        build_dataset([r], "paper")
+
+
+def test_no_regressor_spans_two_recordings() -> None:
+    a = rec(0.02 * np.arange(10), np.arange(10.), np.arange(10.))
+    b = rec(0.02 * np.arange(7), 1000 + np.arange(7.), 1000 + np.arange(7.))
+    cfg = IdentificationConfig(name="t", pw_lags=3, angle_lags=2)
+    ds = build_dataset([a, b], cfg)
+    assert len(ds) == (10 - 3) + (7 - 3)
+    assert ds.segments == [(0, 7), (7, 11)]
+    rows = np.column_stack((ds.X, ds.y))
+    from_a = np.all(rows < 1000, axis=1)
+    from_b = np.all(rows >= 1000, axis=1)
+    assert np.all(from_a | from_b)
+    assert from_a.sum() == 7 and from_b.sum() == 4
+
+
+def test_chronological_holdout() -> None:
+    runs = [synthetic_run(i, duration_s=4.0) for i in range(3)]
+    train_part, test_part = chronological_split(runs)
+    assert test_part == [runs[2]] and train_part == runs[:2]
+    train_part, test_part = chronological_split(runs, 0.25)
+    assert sum(map(len, test_part)) == pytest.approx(0.25 * sum(map(len, runs)), abs=1)
+    assert [r.name for r in train_part] == ["run0", "run1", "run2"]
+    assert [r.name for r in test_part] == ["run2"]
+    # the cut run: its training piece ends before its test piece begins
+    assert train_part[-1].t_s[-1] < test_part[0].t_s[0]
+    np.testing.assert_array_equal(np.concatenate((train_part[-1].angle_deg,
+                                                  test_part[0].angle_deg)), runs[2].angle_deg)
+
+
+def test_training_set_keeps_identification_and_tuned_runs() -> None:
+    r = [synthetic_run(i, duration_s=1.0) for i in range(4)]
+    runs = [(r[0], "identification"), (r[1], "empirical"), (r[2], "tuned"), (r[3], "empirical")]
+    assert training_set(runs) == [r[0], r[2]]
+    with pytest.raises(ValueError, match="unknown role 'sham'"):
+        training_set([(r[0], "sham")])
+
+
+def test_bad_configurations() -> None:
+    with pytest.raises(ValueError, match="objective"):
+        IdentificationConfig(name="x", objective="magic")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="pw_lags"):
+        IdentificationConfig(name="x", pw_lags=0)
+    with pytest.raises(ValueError, match="unknown identification configuration"):
+        train([synthetic_run(0, 2.0)], "nope")
+
+
+# --- training -------------------------------------------------------------------------------
+
+def test_paper_config_is_the_papers_network() -> None:
+    cfg = CONFIGS["paper"]
+    assert (cfg.pw_lags, cfg.angle_lags, cfg.hidden_units, cfg.objective, cfg.residual) == (
+        1, 1, 250, "one_step", False)
+    assert cfg.ts_s == 0.02
+
+
+def test_same_seed_same_model_other_seed_other_model() -> None:
+    runs = [synthetic_run(1, 6.0), synthetic_run(2, 6.0)]
+    for cfg in (SMALL, SMALL_FREE):
+        a, b = train(runs, cfg, seed=3), train(runs, cfg, seed=3)
+        c = train(runs, cfg, seed=4)
+        np.testing.assert_array_equal(a.narx.w1, b.narx.w1)
+        np.testing.assert_array_equal(a.narx.w2, b.narx.w2)
+        assert not np.array_equal(a.narx.w1, c.narx.w1)
+
+
+def test_progress_reports_a_falling_loss_and_can_cancel() -> None:
+    runs = [synthetic_run(1, 10.0)]
+    seen: list[tuple[int, float]] = []
+    train(runs, dataclasses.replace(SMALL, max_epochs=8), progress=lambda e, lo: seen.append(
+        (e, lo)))
+    assert [e for e, _ in seen] == list(range(len(seen))) and len(seen) >= 3
+    assert seen[-1][1] < seen[0][1]
+
+    class CancelledError(Exception):
+        pass
+
+    calls: list[int] = []
+
+    def cancel(epoch: int, loss: float) -> None:
+        calls.append(epoch)
+        if epoch == 1:
+            raise CancelledError
+
+    with pytest.raises(CancelledError):
+        train(runs, SMALL_FREE, progress=cancel)
+    assert calls == [0, 1]
+
+
+def test_one_step_model_fits_a_synthetic_plant() -> None:
+    runs = [synthetic_run(i, 20.0) for i in range(3)]
+    model = train(runs[:2], dataclasses.replace(SMALL, max_epochs=20), holdout=runs[2:])
+    assert model.report is not None
+    assert model.report.one_step["r2"] > 0.99
+    assert model.report.free_run["rmse_deg"] < 3.0
+    assert model.recording_ids == ["run0", "run1"]
+
+
+# --- serialisation --------------------------------------------------------------------------
+
+def test_round_trip_gives_identical_predictions() -> None:
+    runs = [synthetic_run(5, 6.0)]
+    model = train(runs, SMALL_FREE, seed=7, holdout=[synthetic_run(6, 4.0)])
+    back = TrainedModel.from_bytes(model.to_bytes())
+    ds = build_dataset(runs, SMALL_FREE)
+    np.testing.assert_array_equal(back.narx.predict(ds.X), model.narx.predict(ds.X))
+    assert back.config == model.config and back.seed == 7
+    assert back.recording_ids == model.recording_ids and back.train_s == model.train_s
+    assert back.report is not None and model.report is not None
+    assert back.report.to_dict() == model.report.to_dict()
+
+
+def test_garbage_and_corrupted_bytes_raise_value_error() -> None:
+    data = train([synthetic_run(5, 3.0)], SMALL).to_bytes()
+    with pytest.raises(ValueError, match="not an NMES NARX model"):
+        TrainedModel.from_bytes(b"\x00garbage" * 10)
+    with pytest.raises(ValueError, match="checksum"):
+        TrainedModel.from_bytes(data[:-20])
+    flipped = bytearray(data)
+    flipped[-30] ^= 0x01
+    with pytest.raises(ValueError, match="checksum"):
+        TrainedModel.from_bytes(bytes(flipped))
+
+
+# --- evaluation -----------------------------------------------------------------------------
+
+def test_batched_free_run_matches_the_reference() -> None:
+    model = train([synthetic_run(3, 6.0)], dataclasses.replace(SMALL_FREE, pw_lags=3,
+                                                               angle_lags=2))
+    test = synthetic_run(4, 5.0)
+    fast = free_run_series(model.narx, test.pw_us, test.angle_deg)
+    ref = model.narx.free_run(test.pw_us, test.angle_deg[:3])
+    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-9)
+
+
+def test_report_persistence_and_units() -> None:
+    runs = [synthetic_run(i, 8.0) for i in range(2)]
+    model = train(runs[:1], SMALL)
+    rep = evaluate(model, runs[:1], runs[1:])
+    theta = runs[1].angle_deg[::1]
+    assert rep.persistence["rmse_deg"] == pytest.approx(np.sqrt(np.mean(np.diff(theta) ** 2)))
+    assert rep.one_step["mse"] == pytest.approx(rep.one_step["rmse_deg"] ** 2)
+    assert rep.corr_pw_angle == pytest.approx(np.corrcoef(runs[0].pw_us,
+                                                          runs[0].angle_deg)[0, 1])
+    assert set(rep.to_dict()) >= {"corr_pw_angle", "one_step", "free_run", "persistence"}
+
+
+# --- nmes identify --------------------------------------------------------------------------
+
+def test_cli_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    paths = []
+    for i in range(2):
+        p = tmp_path / f"r{i}.csv"
+        write_csv(synthetic_run(i, 6.0), p)
+        paths.append(str(p))
+    out = tmp_path / "model.bin"
+    code = main(["identify", "--train", paths[0], "--test", paths[1], "--config", "paper",
+                 "--json", "--out", str(out)])
+    assert code == 0
+    result = json.loads(capsys.readouterr().out)
+    assert set(result) == {"config", "corr_pw_angle", "one_step", "free_run", "persistence",
+                           "train_s"}
+    assert set(result["one_step"]) == {"r2", "rmse_deg", "mse"}
+    assert set(result["free_run"]) == {"r2", "rmse_deg"}
+    assert result["config"] == "paper"
+    model = TrainedModel.from_bytes(out.read_bytes())
+    assert model.recording_ids == ["r0"]
+    assert model.report is not None
+    assert model.report.free_run["rmse_deg"] == result["free_run"]["rmse_deg"]
+    assert read_csv(paths[1]).name == "r1"
+
+
+def test_cli_bad_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    good = tmp_path / "good.csv"
+    write_csv(synthetic_run(0, 2.0), good)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t_s,ref_deg,angle_deg,pw_us\n0,0,0,100\n0.02,0,abc,100\n")
+    code = main(["identify", "--train", str(good), "--test", str(bad), "--json"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "bad.csv" in err and "line 3" in err
