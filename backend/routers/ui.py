@@ -26,6 +26,7 @@ from fastapi.responses import HTMLResponse, RedirectResponse
 from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
+from markupsafe import Markup
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -117,9 +118,10 @@ def _page(request: Request, name: str, principal: Principal, **context: Any) -> 
                                                       **context})
 
 
-def _json(value: Any) -> str:
-    """JSON for a ``<script type=application/json>`` block (no ``</`` inside)."""
-    return json.dumps(value, default=str, separators=(",", ":")).replace("</", "<\\/")
+def _json(value: Any) -> Markup:
+    """JSON for a ``<script type=application/json>`` block (no ``</`` or ``<!--`` inside)."""
+    text = json.dumps(value, default=str, separators=(",", ":"))
+    return Markup(text.replace("<", "\\u003c"))
 
 
 templates.env.filters["tojson_script"] = _json

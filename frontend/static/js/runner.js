@@ -89,6 +89,7 @@ function renderMetrics(run) {
 export async function watchRun(run, { title } = {}) {
   const panel = $("run-panel");
   panel.hidden = false;
+  panel.scrollIntoView({ block: "start" });
   $("run-title").textContent = title || `Run ${run.id}`;
   $("run-metrics").innerHTML = "";
   const stopBtn = $("stop-button");
@@ -96,7 +97,7 @@ export async function watchRun(run, { title } = {}) {
   stopBtn.hidden = false;
   stopBtn.classList.remove("pressed");
   stopBtn.onclick = requestStop;
-  stopBtn.focus();
+  stopBtn.focus({ preventScroll: true });
   setButtons(true);
   const progress = $("run-progress");
   const status = $("run-status");
@@ -107,7 +108,8 @@ export async function watchRun(run, { title } = {}) {
     plot.append(cols);
     const t = cols.t_s[cols.t_s.length - 1];
     progress.value = Math.min(100, (100 * t) / run.duration_s);
-    status.textContent = `${current && current.stopping ? "Stopping… " : "Running: "}${t.toFixed(1)} s of ${run.duration_s} s`;
+    if (!current) return; // the run is over: its final status stays shown
+    status.textContent = `${current.stopping ? "Stopping… " : "Running: "}${t.toFixed(1)} s of ${run.duration_s} s`;
   };
   const es = new EventSource(`/api/v1/runs/${run.id}/live`);
   es.addEventListener("chunk", (ev) => onChunk(JSON.parse(ev.data)));

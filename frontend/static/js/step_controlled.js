@@ -65,7 +65,7 @@ async function afterRun(run) {
 }
 
 for (const btn of document.querySelectorAll(".run-btn")) {
-  btn.dataset.runControl = btn.disabled ? "" : "1";
+  if (!btn.disabled) btn.dataset.runControl = "1";
   btn.addEventListener("click", async () => {
     const { reference, source } = btn.dataset;
     const body = { kind: "controlled", reference, gains_source: source };

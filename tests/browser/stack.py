@@ -1,0 +1,176 @@
+"""The real stack for the browser tests: API server (uvicorn), Celery worker and a simulated
+bridge as subprocesses on a temp SQLite database, plus chromium through Playwright.
+
+Set-up (clinics, users, a device token) goes through the backend's services; everything
+else the tests do goes through the browser.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import importlib.util
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+from alembic import command
+from alembic.config import Config
+from sqlalchemy.orm import sessionmaker
+
+from backend.db import make_engine
+from backend.services import accounts
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync"]
+PASSWORD = "clinic-password-1"
+STOP_LINE = re.compile(r"^(\S+ \S+) WARNING .*run (\d+): stop requested")
+
+
+def free_port() -> int:
+    """A TCP port free on the loopback interface."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def has_worker_command() -> bool:
+    """Whether ``nmes worker`` exists in this build."""
+    return importlib.util.find_spec("nmes_cli.worker_cmd") is not None
+
+
+@dataclass
+class Stack:
+    """Server, worker and bridge processes and what the tests need to drive them."""
+
+    tmp: Path
+    port: int = field(default_factory=free_port)
+    procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+    ids: dict[str, int] = field(default_factory=dict)
+    tokens: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def url(self) -> str:
+        """Base URL of the API server."""
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def db_url(self) -> str:
+        """The SQLite database of this stack."""
+        return f"sqlite:///{self.tmp / 'nmes.sqlite3'}"
+
+    def env(self) -> dict[str, str]:
+        """Environment of the subprocesses (embedded broker and database under ``tmp``)."""
+        env = {k: v for k, v in os.environ.items()
+               if k not in ("REDIS_URL", "CELERY_BROKER_URL", "DATABASE_URL")}
+        env.update(DATABASE_URL=self.db_url, NMES_DATA_DIR=str(self.tmp / "data"),
+                   SECRET_KEY="browser-tests", NMES_ENV="development",
+                   PYTHONUNBUFFERED="1")
+        return env
+
+    def migrate_and_seed(self) -> None:
+        """Schema at head; clinics A and B, admin, clinicians of A and B, device of A."""
+        cfg = Config(str(REPO_ROOT / "alembic.ini"))
+        cfg.set_main_option("script_location", str(REPO_ROOT / "migrations"))
+        cfg.set_main_option("sqlalchemy.url", self.db_url)
+        command.upgrade(cfg, "head")
+        engine = make_engine(self.db_url)
+        with sessionmaker(engine)() as db:
+            a = accounts.create_clinic(db, name="Clinic A")
+            b = accounts.create_clinic(db, name="Clinic B")
+            admin = accounts.create_user(db, username="admin", password=PASSWORD, role="admin",
+                                         clinic_id=a.id, full_name="Ada Admin")
+            clin = accounts.create_user(db, username="clin_a", password=PASSWORD,
+                                        role="clinician", clinic_id=a.id,
+                                        full_name="Carla Clinician")
+            other = accounts.create_user(db, username="clin_b", password=PASSWORD,
+                                         role="clinician", clinic_id=b.id,
+                                         full_name="Bruno Other")
+            device, token = accounts.create_device(db, name="Chair 1 (simulated)",
+                                                   clinic_id=a.id)
+            db.commit()
+            self.ids.update(clinic_a=a.id, clinic_b=b.id, admin=admin.id, clinician=clin.id,
+                            other_clinician=other.id, device=device.id)
+            self.tokens["device"] = token
+        engine.dispose()
+
+    def _spawn(self, name: str, args: list[str]) -> subprocess.Popen[bytes]:
+        log = open(self.tmp / f"{name}.log", "wb")  # noqa: SIM115  (closed with the process)
+        proc = subprocess.Popen(args, cwd=REPO_ROOT, env=self.env(), stdout=log,
+                                stderr=subprocess.STDOUT, start_new_session=True)
+        self.procs[name] = proc
+        return proc
+
+    def start_server(self) -> None:
+        """uvicorn on the free port; waits until /healthz answers."""
+        self._spawn("server", [sys.executable, "-m", "uvicorn", "backend.app:create_app",
+                               "--factory", "--host", "127.0.0.1", "--port", str(self.port),
+                               "--log-level", "warning"])
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(f"{self.url}/healthz", timeout=1).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            if self.procs["server"].poll() is not None:
+                break
+            time.sleep(0.2)
+        raise RuntimeError(f"the server did not start: {self.log('server')[-2000:]}")
+
+    def start_bridge(self, *, preset: str = "sci", seed: int = 3) -> None:
+        """The simulated bridge (``nmes bridge --simulated``) with the device's token."""
+        self._spawn("bridge", [sys.executable, "-m", "nmes_cli.main", "bridge", "--backend",
+                               self.url, "--token", self.tokens["device"], "--simulated",
+                               preset, "--seed", str(seed), "--journal",
+                               str(self.tmp / "bridge-journal.sqlite3"),
+                               # the test machine is shared by chromium, the server and the
+                               # worker: late ticks are expected there, not a fault to stop on
+                               "--max-missed-deadlines", "100000"])
+
+    def start_worker(self) -> None:
+        """``nmes worker`` on the embedded broker."""
+        self._spawn("worker", [sys.executable, "-m", "nmes_cli.main", "worker"])
+
+    def log(self, name: str) -> str:
+        """What a process wrote so far."""
+        path = self.tmp / f"{name}.log"
+        return path.read_text(errors="replace") if path.exists() else ""
+
+    def bridge_stop_times(self) -> dict[int, float]:
+        """Wall-clock time (epoch s) at which the bridge logged each run's stop request."""
+        out = {}
+        for line in self.log("bridge").splitlines():
+            m = STOP_LINE.match(line)
+            if m:
+                when = dt.datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f")
+                out[int(m.group(2))] = when.timestamp()  # local time, as logging writes it
+        return out
+
+    def stop(self) -> None:
+        """SIGINT (bridge drains its uploads), then SIGTERM, then SIGKILL."""
+        for name in ("bridge", "worker", "server"):
+            proc = self.procs.get(name)
+            if proc is None or proc.poll() is not None:
+                continue
+            os.killpg(proc.pid, signal.SIGINT if name == "bridge" else signal.SIGTERM)
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=5)
+
+
+def launch_browser(playwright: Any) -> Any:
+    """Debian's chromium (never a downloaded browser)."""
+    return playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)

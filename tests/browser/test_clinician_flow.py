@@ -1,0 +1,329 @@
+"""Playwright in Debian's chromium against the real server, a real worker and a simulated bridge.
+
+Screenshots of every step go to ``var/ui-screenshots/<test name>/`` (printed at the end of
+each test) so that a person can look at them.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from tests.browser.stack import PASSWORD, REPO_ROOT, Stack, has_worker_command, launch_browser
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+playwright_api = pytest.importorskip("playwright.sync_api")
+SHOTS_ROOT = REPO_ROOT / "var" / "ui-screenshots"
+RUN_TIMEOUT_MS = 120_000
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    """Server + simulated SCI bridge (+ worker when this build has ``nmes worker``)."""
+    if not Path("/usr/bin/chromium").exists():
+        pytest.skip("needs Debian's chromium at /usr/bin/chromium")
+    st = Stack(tmp_path_factory.mktemp("ui-stack"))
+    st.migrate_and_seed()
+    st.start_server()
+    st.start_bridge(preset="sci", seed=3)
+    if has_worker_command():
+        st.start_worker()
+    yield st
+    st.stop()
+
+
+@pytest.fixture(scope="module")
+def browser(stack: Stack) -> Iterator[Any]:
+    with playwright_api.sync_playwright() as p:
+        b = launch_browser(p)
+        yield b
+        b.close()
+
+
+class Shots:
+    """Numbered full-page screenshots of one test."""
+
+    def __init__(self, name: str) -> None:
+        self.dir = SHOTS_ROOT / name
+        self.dir.mkdir(parents=True, exist_ok=True)
+        for old in self.dir.glob("*.png"):
+            old.unlink()
+        self.n = 0
+
+    def __call__(self, page: Any, label: str, *, full_page: bool = True) -> None:
+        self.n += 1
+        page.screenshot(path=str(self.dir / f"{self.n:02d}_{label}.png"), full_page=full_page)
+
+
+def new_page(browser: Any, *, width: int = 1280, height: int = 800) -> Any:
+    ctx = browser.new_context(viewport={"width": width, "height": height})
+    page = ctx.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.js_errors = errors
+    return page
+
+
+def login(page: Any, stack: Stack, username: str) -> None:
+    page.goto(f"{stack.url}/login")
+    page.get_by_label("User name").fill(username)
+    page.get_by_label("Password").fill(PASSWORD)
+    page.keyboard.press("Enter")  # forms work from the keyboard
+    page.wait_for_url(re.compile(r".*/patients$"))
+
+
+def api_client(stack: Stack, username: str) -> httpx.Client:
+    """An API client logged in as ``username`` (cookie + CSRF header), for set-up and checks."""
+    client = httpx.Client(base_url=stack.url, timeout=30)
+    r = client.post("/api/v1/auth/login", json={"username": username, "password": PASSWORD})
+    r.raise_for_status()
+    client.headers["X-CSRF-Token"] = r.json()["csrf_token"]
+    return client
+
+
+def wait_run_end(page: Any) -> None:
+    """Wait until the live run on the page has ended (its metrics are shown)."""
+    page.wait_for_selector("#stop-button", state="hidden", timeout=RUN_TIMEOUT_MS)
+    page.wait_for_function("document.querySelector('#run-metrics').textContent.length > 0",
+                           timeout=30_000)
+
+
+def confirm_run(page: Any) -> None:
+    page.wait_for_selector("#confirm-dialog[open]")
+    page.click("#confirm-start")
+    page.wait_for_selector("#stop-button", state="visible")
+
+
+def create_patient(page: Any, shots: Shots, code: str) -> int:
+    page.click("text=New patient")
+    page.get_by_label("Code (pseudonym, letters, digits, - and _)").fill(code)
+    page.get_by_label("spinal cord injury (SCI)").check()
+    page.get_by_label("Injury level (e.g. T10)").fill("T10")
+    shots(page, "new_patient_form")
+    page.click("#patient-form button[type=submit]")
+    page.wait_for_url(re.compile(r".*/patients/\d+$"))
+    return int(page.url.rsplit("/", 1)[1])
+
+
+def do_setup_and_motor_point(page: Any, shots: Shots, *, stored_spot: bool) -> None:
+    page.wait_for_url(re.compile(r".*/setup$"))
+    assert page.input_value("#current_ma") == "120"  # SCI default
+    shots(page, "setup")
+    page.click("#setup-form button[type=submit]")
+    page.wait_for_url(re.compile(r".*/motor-point$"))
+    if stored_spot:
+        assert page.is_visible("#stored-spot") and page.is_visible("#prev-spot")
+        page.click("#use-stored")
+    else:
+        page.click("#thigh", position={"x": 150, "y": 250})
+        page.get_by_label("Motor threshold found (mA)").fill("35")
+    assert page.input_value("#x_mm") != ""
+    shots(page, "motor_point")
+    page.click("#motor-form button[type=submit]")
+    page.wait_for_url(re.compile(r".*/rho$"))
+
+
+def do_rho_tests(page: Any, shots: Shots) -> None:
+    for n, pw in enumerate((200, 260, 330, 390)):
+        page.fill("#pw_us", str(pw))
+        page.click("#run-rho")
+        confirm_run(page)
+        if n == 0:
+            page.wait_for_timeout(2500)
+            shots(page, "rho_test_live", full_page=False)
+        page.wait_for_load_state("load")
+        page.wait_for_function(f"document.querySelectorAll('#rho-table tbody tr').length > {n}"
+                               " && !document.querySelector('#rho-table td[colspan]')",
+                               timeout=RUN_TIMEOUT_MS)
+        if page.input_value("#rho_max_us"):
+            break
+    page.wait_for_timeout(500)
+    assert page.input_value("#rho_min_us"), "no rho_min suggested from the steps"
+    if not page.input_value("#rho_max_us"):
+        page.fill("#rho_max_us", "390")
+        page.fill("#pw_upper_us", "390")
+    shots(page, "rho_result")
+    page.click("#rho-form button[type=submit]")
+    page.wait_for_url(re.compile(r".*/(identification|tuning)$"))
+
+
+def do_identification(page: Any, shots: Shots) -> None:
+    page.click("#run-identification")
+    confirm_run(page)
+    page.wait_for_timeout(8000)
+    shots(page, "identification_live", full_page=False)
+    wait_run_end(page)
+    shots(page, "identification_done")
+    page.click("#identification-done")
+    page.wait_for_url(re.compile(r".*/tuning$"))
+
+
+def do_tuning(page: Any, shots: Shots, *, expect_prepared: bool) -> None:
+    if page.is_visible("#start-tuning"):
+        assert not expect_prepared, "the second session should use the prepared gains"
+        page.click("#start-tuning")
+        page.wait_for_timeout(1500)
+        shots(page, "tuning_progress")
+        page.wait_for_selector("#choose-form", timeout=600_000)
+    page.wait_for_load_state("load")
+    page.wait_for_timeout(1000)
+    assert page.locator(".candidates").count() == 2  # sine and step
+    # pick the second-best sine candidate from the keyboard, keep the best step one
+    page.focus("#pick-" + page.get_attribute(".candidates[data-reference=sine]", "data-tuning")
+               + "-1")
+    page.keyboard.press("Space")
+    shots(page, "tuning_candidates")
+    page.click("#use-gains")
+    page.wait_for_url(re.compile(r".*/controlled$"))
+
+
+def do_controlled(page: Any, shots: Shots) -> None:
+    for ref in ("sine", "step"):
+        for src in ("tuned", "empirical"):
+            if page.is_visible("#skip-rest"):
+                page.click("#skip-rest")
+            page.click(f"#run-{ref}-{src}")
+            confirm_run(page)
+            page.wait_for_timeout(6000)
+            shots(page, f"controlled_{ref}_{src}_live", full_page=False)
+            wait_run_end(page)
+            assert page.is_visible("#rest-timer.active")  # rest starts after each run
+            shots(page, f"controlled_{ref}_{src}_metrics")
+    page.on("dialog", lambda d: d.accept())
+    page.click("#close-session")
+    page.wait_for_url(re.compile(r".*/summary$"))
+    shots(page, "session_closed")
+
+
+def test_other_clinic_cannot_reach_the_patient(stack: Stack, browser: Any) -> None:
+    owner = api_client(stack, "clin_a")
+    patient = owner.post("/api/v1/patients", json={"code": "X9", "condition": "sci"}).json()
+    session = owner.post(f"/api/v1/patients/{patient['id']}/sessions", json={}).json()
+    shots = Shots("other_clinic")
+    page = new_page(browser)
+    login(page, stack, "clin_b")
+    assert "X9" not in page.inner_text("#patient-table")
+    for path in (f"/patients/{patient['id']}", f"/patients/{patient['id']}/history",
+                 f"/sessions/{session['id']}", f"/sessions/{session['id']}/setup"):
+        response = page.goto(f"{stack.url}{path}")  # typing the URL
+        assert response.status == 403, path
+        assert "belongs to another clinic" in page.inner_text("main")
+    shots(page, "forbidden")
+    print(f"screenshots: {shots.dir}")
+
+
+def _controlled_session(stack: Stack) -> tuple[int, int]:
+    """A patient whose session is at the controlled step (set up through the API, quickly)."""
+    c = api_client(stack, "clin_a")
+    p = c.post("/api/v1/patients", json={"code": "STOP1", "condition": "sci"}).json()
+    s = c.post(f"/api/v1/patients/{p['id']}/sessions", json={}).json()
+    sid = s["id"]
+    c.post(f"/api/v1/sessions/{sid}/setup", json={
+        "current_ma": 120, "resting_angle_deg": 0, "device_id": stack.ids["device"]}
+    ).raise_for_status()
+    c.post(f"/api/v1/sessions/{sid}/motor-point",
+           json={"description": "test spot"}).raise_for_status()
+    c.post(f"/api/v1/sessions/{sid}/rho", json={"rho_min_us": 190, "rho_max_us": 330}
+           ).raise_for_status()
+    run = c.post(f"/api/v1/sessions/{sid}/runs",
+                 json={"kind": "identification", "duration_s": 5, "seed": 1}).json()
+    c.post(f"/api/v1/runs/{run['id']}/confirm").raise_for_status()
+    deadline = time.monotonic() + 60
+    while c.get(f"/api/v1/runs/{run['id']}").json()["status"] not in ("completed", "stopped"):
+        assert time.monotonic() < deadline, "the bridge did not finish the identification run"
+        time.sleep(0.3)
+    c.post(f"/api/v1/sessions/{sid}/identification/complete").raise_for_status()
+    c.post(f"/api/v1/sessions/{sid}/tuning/complete",
+           json={"allow_without_tuned_gains": True}).raise_for_status()
+    return p["id"], sid
+
+
+def test_stop_button_ends_a_controlled_run_within_200_ms(stack: Stack, browser: Any) -> None:
+    _, sid = _controlled_session(stack)
+    shots = Shots("stop_button")
+    page = new_page(browser)
+    login(page, stack, "clin_a")
+    page.goto(f"{stack.url}/sessions/{sid}")
+    page.wait_for_url(re.compile(r".*/controlled$"))
+    client = api_client(stack, "clin_a")
+    for how in ("click", "Escape"):
+        if page.is_visible("#skip-rest"):
+            page.click("#skip-rest")
+        page.click("#run-sine-empirical")
+        confirm_run(page)
+        page.wait_for_function("document.querySelector('#run-progress').value > 5",
+                               timeout=30_000)
+        shots(page, f"running_before_{how}", full_page=False)
+        if how == "click":
+            page.click("#stop-button")
+        else:
+            page.keyboard.press("Escape")
+        wait_run_end(page)
+        stop = page.evaluate("window.__nmesStop")
+        run = client.get(f"/api/v1/runs/{stop['runId']}").json()
+        assert run["status"] == "stopped" and run["stop_cause"] == "browser_stop"
+        assert run["stop_t_s"] is not None and run["stop_t_s"] < run["duration_s"] - 1
+        bridge_at = stack.bridge_stop_times().get(run["id"])
+        assert bridge_at is not None, "the bridge did not log the stop request"
+        latency_s = bridge_at - stop["clickedAt"] / 1000
+        print(f"{how}: bridge recorded the stop {latency_s * 1000:.0f} ms after the browser")
+        assert -0.05 < latency_s < 0.2  # log timestamps have 1 ms resolution
+        shots(page, f"stopped_by_{how}")
+    assert not page.js_errors
+    print(f"screenshots: {shots.dir}")
+
+
+@pytest.mark.skipif(not has_worker_command(), reason="needs `nmes worker` (workers/)")
+def test_two_sessions_and_admin_history(stack: Stack, browser: Any) -> None:
+    shots = Shots("two_sessions")
+    page = new_page(browser)
+    login(page, stack, "clin_a")
+    shots(page, "patients")
+    patient_id = create_patient(page, shots, "P1")
+    shots(page, "patient_page")
+    # session 1: every step, both references, tuned and empirical runs
+    page.click("#start-session")
+    do_setup_and_motor_point(page, shots, stored_spot=False)
+    do_rho_tests(page, shots)
+    do_identification(page, shots)
+    do_tuning(page, shots, expect_prepared=False)
+    do_controlled(page, shots)
+    # the next session is prepared (model retrained, gains tuned) when session 1 closes
+    page.goto(f"{stack.url}/patients/{patient_id}")
+    page.wait_for_selector("#status-gains .badge.ok", timeout=600_000)
+    shots(page, "patient_next_session_ready")
+    page.click("#start-session")
+    do_setup_and_motor_point(page, shots, stored_spot=True)
+    do_rho_tests(page, shots)
+    assert page.url.endswith("/tuning")  # later sessions skip the identification run
+    do_tuning(page, shots, expect_prepared=True)
+    do_controlled(page, shots)
+    # an admin reviews the history
+    admin = new_page(browser)
+    login(admin, stack, "admin")
+    admin.goto(f"{stack.url}/patients/{patient_id}/history")
+    admin.wait_for_selector("#bar-sine .main-svg")
+    rows = admin.locator("#table-sine tbody tr")
+    assert rows.count() == 2
+    for table in ("#table-sine", "#table-step"):
+        text = admin.inner_text(table)
+        assert "Mean (std)" in text and "—" not in admin.inner_text(f"{table} tbody")
+    assert admin.locator("#table-models tbody tr").count() >= 2
+    shots(admin, "admin_history_top", full_page=False)
+    admin.locator(".plot.lazy").last.scroll_into_view_if_needed()
+    admin.wait_for_function("[...document.querySelectorAll('.plot.lazy')]"
+                            ".every(e => e.dataset.plotted || e.textContent)", timeout=60_000)
+    assert admin.locator("text=model (simulated)").count() > 0
+    shots(admin, "admin_history_full")
+    tablet = new_page(browser, width=800, height=1180)
+    login(tablet, stack, "admin")
+    tablet.goto(f"{stack.url}/patients/{patient_id}/history")
+    shots(tablet, "admin_history_tablet", full_page=False)
+    assert not page.js_errors and not admin.js_errors
+    print(f"screenshots: {shots.dir}")
