@@ -134,11 +134,22 @@ class Perm(StrEnum):
     """any authenticated caller, user or device"""
 
 
+class _Unscoped:
+    """Marker: the check is at role level, no particular resource."""
+
+
+UNSCOPED = _Unscoped()
+
+
 def authorize(
-    principal: Principal, perm: Perm, *, clinic_id: int | None = None,
-    device_id: int | None = None, what: str = "this resource",
+    principal: Principal, perm: Perm, *, clinic_id: int | _Unscoped = UNSCOPED,
+    device_id: int | _Unscoped | None = UNSCOPED, what: str = "this resource",
 ) -> None:
-    """The permission check of every route; raises 401 or 403 with the reason."""
+    """The permission check of every route; raises 401 or 403 with the reason.
+
+    ``clinic_id`` / ``device_id`` scope the check to a resource of that clinic or device; a
+    resource without a device (``device_id=None``, e.g. an imported run) belongs to no device.
+    """
     if principal.kind == "anonymous":
         raise UnauthenticatedError("log in (session cookie) or send a device token")
     if perm is Perm.ANY:
@@ -146,7 +157,7 @@ def authorize(
     if perm is Perm.DEVICE:
         if principal.device is None:
             raise ForbiddenError("only a device (bridge) may call this")
-        if device_id is not None and device_id != principal.device.id:
+        if not isinstance(device_id, _Unscoped) and device_id != principal.device.id:
             raise ForbiddenError(f"{what} is not planned for this device")
         return
     user = principal.user
@@ -154,7 +165,7 @@ def authorize(
         raise ForbiddenError("a device may only use the device API")
     if perm is Perm.ADMIN and user.role != "admin":
         raise ForbiddenError("only an admin may do this")
-    if perm is Perm.CLINIC and user.role != "admin" and clinic_id is not None \
+    if perm is Perm.CLINIC and user.role != "admin" and not isinstance(clinic_id, _Unscoped) \
             and clinic_id != user.clinic_id:
         raise ForbiddenError(f"{what} belongs to another clinic")
 

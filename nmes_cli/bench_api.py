@@ -5,6 +5,8 @@ Measures (medians of ``--repeats`` rounds, side by side in one run):
   4 columns) into uvicorn with the real app; target >= 200,000 samples/s;
 - read-back: ``GET /api/v1/runs/{id}/samples`` of a 12,000-sample run (full and decimated to
   2,000 points); target <= 50 ms;
+- stop latency: browser ``POST /runs/{id}/stop`` until the bridge's open commands long poll
+  answers (includes the stop request itself); target <= 100 ms;
 - training set: ``load_training_set`` of a patient with five sessions (identification run +
   ten tuned 60 s runs at 200 Hz, empirical runs excluded); target <= 300 ms.
 
@@ -192,6 +194,41 @@ def _training_set(ctx: dict[str, Any], repeats: int) -> tuple[float, int]:
     return statistics.median(times) * 1e3, n_samples
 
 
+def _stop_latency(ctx: dict[str, Any], base: str, repeats: int) -> tuple[float, float]:
+    """Browser stop -> answer of the bridge's open commands long poll (ms)."""
+    import threading
+
+    import httpx
+
+    dev = httpx.Client(base_url=base, timeout=30,
+                       headers={"Authorization": f"Bearer {ctx['token']}"})
+    browser = httpx.Client(base_url=base, timeout=30, headers={"X-CSRF-Token": ctx["csrf"]},
+                           cookies={"nmes_session": ctx["cookie"], "nmes_csrf": ctx["csrf"]})
+    latencies = []
+    for rid in _new_runs(ctx, max(repeats, 10)):
+        answered: dict[str, float] = {}
+
+        def poll(run_id: int = rid, out: dict[str, float] = answered) -> None:
+            r = dev.get(f"/api/v1/device/runs/{run_id}/commands", params={"wait_s": 10})
+            out["t"] = time.perf_counter()
+            out["stop"] = float(r.json()["stop"])
+
+        th = threading.Thread(target=poll)
+        th.start()
+        time.sleep(0.3)
+        t0 = time.perf_counter()
+        r = browser.post(f"/api/v1/runs/{rid}/stop")
+        if r.status_code != 200:
+            raise RuntimeError(f"stop failed: {r.status_code} {r.text[:200]}")
+        th.join(15)
+        if answered.get("stop") != 1.0:
+            raise RuntimeError("the commands poll did not report the stop")
+        latencies.append((answered["t"] - t0) * 1e3)
+    dev.close()
+    browser.close()
+    return statistics.median(latencies), max(latencies)
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Set up a fresh database and server, measure, tear down."""
     base_url = os.environ.get("NMES_BENCH_DATABASE_URL") or _fresh_database(
@@ -207,6 +244,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         rates = [_ingest_round(ctx, base, bodies, 20, 4) for _ in range(args.repeats)]
         full_ms, decimated_ms = _read_back(ctx, base, args.repeats)
         train_ms, train_n = _training_set(ctx, args.repeats)
+        stop_ms, stop_max_ms = _stop_latency(ctx, base, args.repeats)
     finally:
         proc.terminate()
         proc.wait(10)
@@ -222,5 +260,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "training_set_ms": round(train_ms, 1),
         "training_set_samples": train_n,
         "training_set_target_met": train_ms <= 300,
+        "stop_to_bridge_ms_median": round(stop_ms, 1),
+        "stop_to_bridge_ms_max": round(stop_max_ms, 1),
+        "stop_target_met": stop_max_ms <= 100,
         "repeats": args.repeats,
     }

@@ -137,7 +137,10 @@ def login(
 def open_session(db: Session, *, user: User, ip: str, max_age_s: int) -> LoginResult:
     """Create a browser session for ``user`` (login, or tests and the demo)."""
     token, csrf = new_token(), new_token()
-    expires = utcnow() + dt.timedelta(seconds=max_age_s)
+    now = utcnow()
+    expires = now + dt.timedelta(seconds=max_age_s)
+    db.execute(delete(WebSession).where(WebSession.user_id == user.id,
+                                        WebSession.expires_at <= now))
     db.add(WebSession(token_hash=token_digest(token), user_id=user.id, csrf_token=csrf, ip=ip,
                       expires_at=expires))
     db.flush()

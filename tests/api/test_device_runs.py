@@ -215,3 +215,16 @@ def test_revoked_token_is_refused(world: World) -> None:
     assert admin.post(f"/api/v1/devices/{world.ids['device']}/revoke").status_code == 200
     r = world.client("device").post("/api/v1/device/heartbeat", json={})
     assert r.status_code == 401 and "revoked" in r.json()["detail"]
+
+
+def test_a_run_without_device_belongs_to_no_device(world: World, db: Session) -> None:
+    imported = Run(patient_id=world.ids["patient"], kind="imported", role="tuned",
+                   pw_upper_us=300, duration_s=10, ts_s=0.005, status="completed")
+    db.add(imported)
+    db.commit()
+    for who in ("device", "other_device"):
+        r = world.client(who).get(f"/api/v1/device/runs/{imported.id}")
+        assert r.status_code == 403, (who, r.text)
+        r = world.client(who).put(f"/api/v1/device/runs/{imported.id}/chunks/0",
+                                  json=chunk_body(0.0, 5))
+        assert r.status_code == 403
