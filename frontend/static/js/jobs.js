@@ -21,6 +21,7 @@ export function fraction(progress) {
 export function describe(job) {
   const p = job.progress || {};
   const parts = [];
+  if (Array.isArray(p.completed) && p.completed.length) parts.push(`done: ${p.completed.join(", ")}`);
   if (p.stage || p.phase || p.message) parts.push(p.stage || p.phase || p.message);
   if (p.reference) parts.push(`${p.reference} reference`);
   if (typeof p.epoch === "number") parts.push(`epoch ${p.epoch}${p.epochs ? " / " + p.epochs : ""}`);

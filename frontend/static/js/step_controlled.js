@@ -87,7 +87,7 @@ $("close-session").addEventListener("click", async () => {
     const jobs = await api("GET", `/api/v1/patients/${data.patient_id}/jobs`);
     const queued = jobs.some((j) => j.kind === "prepare_next_session" && j.session_id === data.session_id);
     if (!queued) {
-      await api("POST", `/api/v1/patients/${data.patient_id}/jobs`, { kind: "prepare_next_session", session_id: data.session_id });
+      await api("POST", `/api/v1/patients/${data.patient_id}/jobs`, { kind: "prepare_next_session", session_id: data.session_id, params: { target: "next" } });
     }
     sessionStorage.removeItem(REST_KEY);
     window.location.assign(`/sessions/${data.session_id}`);

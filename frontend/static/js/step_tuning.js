@@ -53,8 +53,10 @@ if (startBtn) {
   startBtn.addEventListener("click", async () => {
     startBtn.disabled = true;
     try {
-      if (startBtn.dataset.train === "1") await runJob("train_model");
-      await runJob("tune_gains", { references: ["sine", "step"] });
+      // first session: train on the identification run, then tune both references (one
+      // job, the same one the server queues when the identification run is stored)
+      if (startBtn.dataset.train === "1") await runJob("prepare_next_session", { target: "current" });
+      else await runJob("tune_gains", {});
       window.location.reload();
     } catch (err) { showError(err); startBtn.disabled = false; }
   });
