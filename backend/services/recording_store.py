@@ -42,7 +42,7 @@ class PackedChunk:
 
 
 def validate_columns(
-    columns: Mapping[str, Sequence[float] | FloatArray], *, pw_upper_us: float,
+    columns: Mapping[str, npt.ArrayLike], *, pw_upper_us: float,
     max_samples: int = MAX_CHUNK_SAMPLES,
 ) -> dict[str, FloatArray]:
     """Check a chunk's columns; raises :class:`InvalidError` naming the column and index.
