@@ -487,7 +487,8 @@ class RhoResult(BaseModel):
 
 StopCause = Literal["patient_button", "browser_stop", "angle_missing", "angle_frozen",
                     "angle_out_of_range", "deadline_missed", "link_lost", "tracking_lost",
-                    "duration_limit", "bridge_error"]
+                    "duration_limit", "bridge_error", "bridge_restart", "bridge_shutdown",
+                    "plan_refused"]
 
 
 class FinishIn(BaseModel):
