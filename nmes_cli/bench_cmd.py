@@ -19,6 +19,7 @@ TARGETS: dict[str, str] = {
     "tuning": "nmes_cli.bench_tuning:run",
     "bridge": "nmes_cli.bench_bridge:run",
     "api": "nmes_cli.bench_api:run",
+    "identification": "nmes_cli.identify_cmd:bench",
 }
 
 

@@ -75,3 +75,41 @@ def _print_table(r: dict[str, Any], hidden: int, out: Path | None) -> None:
     print(f"free run             R2 {f['r2']:.4f}  RMSE {f['rmse_deg']:.3f} deg")
     if out is not None:
         print(f"model written to     {out}")
+
+
+def bench(args: argparse.Namespace) -> dict[str, Any]:
+    """``nmes bench identification``: training times of both configurations (medians).
+
+    3,000 samples: one 60 s run of the study (H1, session v, sine, IGA gains; 2,975 samples at
+    0.02 s). 50,000 samples: the eight runs of the study repeated under distinct names.
+    """
+    import statistics
+    import time
+
+    from nmes.identification import build_dataset, train
+    from nmes.recordings import Recording, read_csv
+
+    data_dir = Path(__file__).resolve().parents[2] / "shared" / "data" / "eaai2021-recordings"
+    files = sorted(data_dir.glob("*.csv"))
+    one = [read_csv(data_dir / "H1_s5_sine_iga.csv")]
+    many: list[Recording] = []
+    while len(build_dataset(many, "default")) < 50_000:
+        for r in (read_csv(f) for f in files):
+            many.append(Recording(r.t_s, r.ref_deg, r.angle_deg, r.pw_us,
+                                  name=f"{r.name}-{len(many)}"))
+    repeats = max(1, int(getattr(args, "repeats", 5)))
+    result: dict[str, Any] = {}
+    # The paper's 250-unit network on 50,000 samples takes minutes: the small case only.
+    cases = (("3000", one, repeats, ("paper", "default")),
+             ("50000", many, max(1, repeats // 3), ("default",)))
+    for label, recs, reps, configs in cases:
+        for config in configs:
+            times = []
+            for _ in range(reps):
+                start = time.perf_counter()
+                train(recs, config, seed=0)
+                times.append(time.perf_counter() - start)
+            result[f"{config}_{label}_samples_s"] = round(statistics.median(times), 3)
+    result["samples_small"] = len(build_dataset(one, "default"))
+    result["samples_large"] = len(build_dataset(many, "default"))
+    return result

@@ -98,7 +98,7 @@ Eight outer L-BFGS steps of 20 iterations: on the study's recordings the one-ste
 improving (to 3 digits) after about five."""
 
 DEFAULT = IdentificationConfig(
-    name="default", pw_lags=2, angle_lags=2, hidden_units=32, residual=True,
+    name="default", pw_lags=2, angle_lags=2, hidden_units=32, residual=False,
     objective="free_run", max_epochs=40, weight_decay=1e-4, windows_per_epoch=256,
     batch_windows=128,
 )

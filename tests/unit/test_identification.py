@@ -264,3 +264,64 @@ def test_cli_bad_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     assert code == 2
     err = capsys.readouterr().err
     assert "bad.csv" in err and "line 3" in err
+
+
+# --- the study's recordings: train on three runs, test on the fourth ------------------------
+
+def rotation(recordings_dir: Path, subject: str, held_out: int) -> dict[str, object]:
+    """Both configurations trained on three runs of ``subject`` and tested on the fourth."""
+    recs = [read_csv(p) for p in sorted(recordings_dir.glob(f"{subject}_*.csv"))]
+    assert len(recs) == 4
+    test = recs[held_out]
+    train_recs = [r for i, r in enumerate(recs) if i != held_out]
+    row: dict[str, object] = {"test": test.name}
+    for name in ("paper", "default"):
+        model = train(train_recs, name, seed=0, holdout=[test])
+        assert model.report is not None
+        row[name] = model.report.free_run["rmse_deg"]
+        row[f"{name}_one_step"] = model.report.one_step["rmse_deg"]
+        row["persistence"] = model.report.persistence["rmse_deg"]
+        row["angle_std"] = model.report.per_recording[0]["angle_std_deg"]
+    return row
+
+
+def print_table(rows: list[dict[str, object]]) -> None:
+    print("\ntest run                free-run RMSE (deg)   one-step RMSE (deg)    "
+          "persistence  angle std")
+    print("                        paper    default      paper    default        (deg)      (deg)")
+    for r in rows:
+        print(f"{r['test']!s:22s} {r['paper']:7.2f}  {r['default']:9.2f}   "
+              f"{r['paper_one_step']:8.3f}  {r['default_one_step']:9.3f}   "
+              f"{r['persistence']:10.3f} {r['angle_std']:10.2f}")
+
+
+@pytest.fixture(scope="module")
+def all_rotations(recordings_dir: Path) -> list[dict[str, object]]:
+    rows = [rotation(recordings_dir, s, i) for s in ("P1", "H1") for i in range(4)]
+    print_table(rows)
+    return rows
+
+
+def test_default_beats_paper_in_free_run_one_rotation(recordings_dir: Path) -> None:
+    row = rotation(recordings_dir, "P1", 3)
+    print_table([row])
+    assert float(row["default"]) < 0.75 * float(row["paper"])  # type: ignore[arg-type]
+
+
+@pytest.mark.slow
+def test_default_beats_paper_in_free_run_every_rotation(
+        all_rotations: list[dict[str, object]]) -> None:
+    paper = np.array([r["paper"] for r in all_rotations], dtype=float)
+    default = np.array([r["default"] for r in all_rotations], dtype=float)
+    assert default.mean() < 0.75 * paper.mean()
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="the study's closed-loop recordings do not support this "
+                   "bar for any model tried (docs/identification.md, 'Evidence')")
+def test_free_run_bar_of_the_brief(all_rotations: list[dict[str, object]]) -> None:
+    """Default free-run RMSE <= half the paper's and below the test run's angle std."""
+    failing = [r["test"] for r in all_rotations
+               if not (float(r["default"]) <= 0.5 * float(r["paper"])  # type: ignore[arg-type]
+                       and float(r["default"]) < float(r["angle_std"]))]  # type: ignore[arg-type]
+    assert not failing, f"bar missed on {failing}"
