@@ -325,3 +325,13 @@ def test_free_run_bar_of_the_brief(all_rotations: list[dict[str, object]]) -> No
                if not (float(r["default"]) <= 0.5 * float(r["paper"])  # type: ignore[arg-type]
                        and float(r["default"]) < float(r["angle_std"]))]  # type: ignore[arg-type]
     assert not failing, f"bar missed on {failing}"
+
+
+def test_search_hidden_returns_one_of_the_tried_sizes() -> None:
+    from nmes.identification import search_hidden
+
+    tried: list[int] = []
+    cfg = search_hidden([synthetic_run(i, 6.0) for i in range(2)], SMALL, trials=3, seed=1,
+                        low=2, high=16, progress=lambda t, h, r: tried.append(h))
+    assert 1 <= len(tried) <= 3 and all(2 <= h <= 16 for h in tried)
+    assert cfg.hidden_units in tried and cfg.name == SMALL.name
