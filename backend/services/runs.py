@@ -243,8 +243,8 @@ def claim_next(db: Session, *, device_id: int) -> Run | None:
 
 def mark_started(db: Session, *, run: Run) -> Run:
     """The bridge started the run's loop."""
-    if run.status == "running":
-        return run
+    if run.status in ("running", "ending", "completed", "stopped"):
+        return run  # a repeated report (the bridge retries when an answer is lost)
     if run.status != "claimed":
         raise ConflictError(f"run {run.id} is {run.status}: only a claimed run can start")
     run.status, run.started_at = "running", utcnow()
@@ -260,22 +260,22 @@ def ingest_chunk(
     ``stored`` is False for an identical duplicate. Raises 409 for different content at an
     existing number, 422 for invalid content; nothing is stored then.
     """
-    if run.status not in CHUNK_STATES:
-        raise ConflictError(f"run {run.id} is {run.status}: chunks are accepted while claimed, "
-                       "running or ending")
     if seq < 0:
         raise InvalidError("chunk numbers start at 0")
+    arrays = store.validate_columns(columns, pw_upper_us=run.pw_upper_us)
+    chunk = store.pack(arrays)
+    existing = db.get(RunChunk, (run.id, seq))
+    if existing is not None:  # a blind retry is acknowledged in any state, even after the end
+        return _duplicate(run, seq, existing, chunk), chunk
+    if run.status not in CHUNK_STATES:
+        raise ConflictError(f"run {run.id} is {run.status}: chunks are accepted while claimed, "
+                            "running or ending")
     if run.status == "ending" and run.finish_report and seq >= run.finish_report["n_chunks"]:
         raise InvalidError(f"run {run.id} was reported finished with "
                            f"{run.finish_report['n_chunks']} chunks; chunk {seq} is beyond")
-    arrays = store.validate_columns(columns, pw_upper_us=run.pw_upper_us)
-    chunk = store.pack(arrays)
     if run.columns is not None and run.columns != chunk.columns:
         raise InvalidError(f"columns {chunk.columns} differ from the run's first chunk "
                            f"{run.columns}")
-    existing = db.get(RunChunk, (run.id, seq))
-    if existing is not None:
-        return _duplicate(run, seq, existing, chunk), chunk
     if chunk.t1_s > run.duration_s + TIME_MARGIN_S:
         raise InvalidError(f"t_s reaches {chunk.t1_s:g} s, beyond the run's planned duration "
                       f"{run.duration_s:g} s")

@@ -173,6 +173,10 @@ def test_chunks_refused_before_claim_and_after_finish(world: World) -> None:
     assert dev.post(f"/api/v1/device/runs/{rid}/finish", json=fin).json()["status"] == "stopped"
     r = dev.put(f"/api/v1/device/runs/{rid}/chunks/1", json=chunk_body(1.0, 10))
     assert r.status_code == 409
+    # a blind retry of a stored chunk and of "started" are still acknowledged
+    r = dev.put(f"/api/v1/device/runs/{rid}/chunks/0", json=chunk_body(0.0, 10))
+    assert r.status_code == 200 and r.json()["stored"] is False
+    assert dev.post(f"/api/v1/device/runs/{rid}/started", json={}).status_code == 200
 
 
 def test_stopped_finish_needs_a_cause(world: World) -> None:
