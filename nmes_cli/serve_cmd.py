@@ -1,4 +1,5 @@
-"""``nmes serve`` (the API under uvicorn) and ``nmes migrate`` (Alembic on DATABASE_URL)."""
+"""``nmes serve`` (the API under uvicorn), ``nmes migrate`` (Alembic on DATABASE_URL) and
+``nmes create-admin`` (the first admin of a new installation)."""
 
 from __future__ import annotations
 
@@ -27,6 +28,12 @@ def register(sub: Any) -> None:
     m.add_argument("--downgrade", action="store_true", help="downgrade to REVISION instead")
     m.add_argument("--url", default=None, help="database URL (default: DATABASE_URL)")
     m.set_defaults(func=run_migrate)
+    a = sub.add_parser("create-admin",
+                       help="create a clinic (if new) and an admin user in it (first start)")
+    a.add_argument("--clinic", required=True, help="clinic name (created if missing)")
+    a.add_argument("--username", required=True)
+    a.add_argument("--url", default=None, help="database URL (default: DATABASE_URL)")
+    a.set_defaults(func=run_create_admin)
 
 
 def alembic_config(url: str) -> Any:
@@ -60,6 +67,38 @@ def run_migrate(args: argparse.Namespace) -> int:
         print(f"nmes migrate: {exc}", file=sys.stderr)
         return 2
     migrate(url, args.revision, downgrade=args.downgrade)
+    return 0
+
+
+def run_create_admin(args: argparse.Namespace) -> int:
+    """``nmes create-admin``: password from NMES_ADMIN_PASSWORD or a prompt."""
+    import getpass
+    import os
+
+    from sqlalchemy import select
+
+    from backend.db import make_engine, make_sessionmaker, session_scope
+    from backend.errors import DomainError
+    from backend.models import Clinic
+    from backend.services import accounts
+    from backend.settings import Settings
+
+    url = args.url or Settings().database_url
+    password = os.environ.get("NMES_ADMIN_PASSWORD") or getpass.getpass("password: ")
+    migrate(url)
+    engine = make_engine(url)
+    try:
+        with session_scope(make_sessionmaker(engine)) as db:
+            clinic = db.scalar(select(Clinic).where(Clinic.name == args.clinic)) or \
+                accounts.create_clinic(db, name=args.clinic)
+            user = accounts.create_user(db, username=args.username, password=password,
+                                        role="admin", clinic_id=clinic.id)
+            print(f"admin {user.username!r} created in clinic {clinic.name!r}")
+    except DomainError as exc:
+        print(f"nmes create-admin: {exc.detail}", file=sys.stderr)
+        return 2
+    finally:
+        engine.dispose()
     return 0
 
 

@@ -1,0 +1,30 @@
+"""``nmes migrate`` and ``nmes create-admin`` on a fresh SQLite file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from sqlalchemy import inspect, select
+
+from backend.db import make_engine, make_sessionmaker
+from backend.models import Base, User
+from backend.services import accounts
+from nmes_cli.main import main
+
+
+def test_migrate_then_create_admin(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                   capsys: pytest.CaptureFixture[str]) -> None:
+    url = f"sqlite:///{tmp_path}/new/nmes.sqlite3"
+    assert main(["migrate", "--url", url]) == 0
+    engine = make_engine(url)
+    assert set(Base.metadata.tables) <= set(inspect(engine).get_table_names())
+    monkeypatch.setenv("NMES_ADMIN_PASSWORD", "first-admin-pw")
+    assert main(["create-admin", "--clinic", "Clinic A", "--username", "root", "--url", url]) == 0
+    assert main(["create-admin", "--clinic", "Clinic A", "--username", "root", "--url", url]) == 2
+    assert "taken" in capsys.readouterr().err
+    with make_sessionmaker(engine)() as db:
+        user = db.scalar(select(User).where(User.username == "root"))
+        assert user is not None and user.role == "admin"
+        assert accounts.password_hasher().verify("first-admin-pw", user.password_hash)
+    engine.dispose()
