@@ -98,7 +98,7 @@ def _user_from_cookie(db: Session, request: Request, cookie: str) -> User | None
         if not (header and hmac.compare_digest(header, ws.csrf_token)
                 and hmac.compare_digest(cookie_csrf, ws.csrf_token)):
             raise ForbiddenError(f"CSRF check failed: send the {CSRF_COOKIE} cookie's value in the "
-                            f"{CSRF_HEADER} header")
+                                 f"{CSRF_HEADER} header")
     return user
 
 

@@ -122,7 +122,7 @@ def login(
         LoginFailure.username == username, LoginFailure.ip == ip, LoginFailure.at >= since)) or 0
     if failures >= max_failures:
         raise ThrottledError(f"too many failed logins for {username!r} from this address; "
-                        f"try again in {window_s // 60} min")
+                             f"try again in {window_s // 60} min")
     user = db.scalar(select(User).where(User.username == username))
     ok = password_hasher().verify(password, user.password_hash if user else _dummy_hash())
     if user is None or not ok or not user.is_active:

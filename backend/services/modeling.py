@@ -122,7 +122,7 @@ def choose_gains(
     session = db.get(TherapySession, tuning.session_id) if tuning.session_id else None
     if session is not None and session.state not in ("tuning", "controlled"):
         raise ConflictError(f"session {session.id} is at step '{session.state}': gains are chosen "
-                       "at the tuning step", state=session.state, next_step=session.state)
+                            "at the tuning step", state=session.state, next_step=session.state)
     if not 0 <= candidate_index < len(tuning.candidates):
         raise InvalidError(f"candidate_index must be in [0, {len(tuning.candidates) - 1}]")
     tuning.chosen_index = candidate_index

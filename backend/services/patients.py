@@ -59,7 +59,7 @@ def delete_patient(db: Session, *, patient: Patient) -> None:
         db.scalar(select(exists().where(Run.patient_id == patient.id)))
     if has_data:
         raise ConflictError(f"patient {patient.code} has sessions or recordings: clinical data are "
-                       "kept, the patient cannot be deleted")
+                            "kept, the patient cannot be deleted")
     db.delete(patient)
     db.flush()
 

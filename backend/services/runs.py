@@ -65,7 +65,7 @@ def _session_ready(db: Session, session: TherapySession, kind: str) -> None:
                                             Run.status.in_(ACTIVE_RUN_STATES)).limit(1))
     if active:
         raise ConflictError(f"run {active} of session {session.id} is not finished yet: stop or "
-                       "finish it before planning another", run_id=active)
+                            "finish it before planning another", run_id=active)
 
 
 def _chosen_gains(db: Session, session: TherapySession, reference: str,
@@ -78,7 +78,7 @@ def _chosen_gains(db: Session, session: TherapySession, reference: str,
     tr = db.scalar(stmt.order_by(TuningResult.chosen_at.desc()).limit(1))
     if tr is None or tr.chosen_gains is None:
         raise ConflictError(f"session {session.id} has no tuned gains chosen for the {reference} "
-                       "reference: choose a candidate, or plan the run with empirical gains")
+                            "reference: choose a candidate, or plan the run with empirical gains")
     return dict(tr.chosen_gains), tr.id
 
 
@@ -278,7 +278,7 @@ def ingest_chunk(
                            f"{run.columns}")
     if chunk.t1_s > run.duration_s + TIME_MARGIN_S:
         raise InvalidError(f"t_s reaches {chunk.t1_s:g} s, beyond the run's planned duration "
-                      f"{run.duration_s:g} s")
+                           f"{run.duration_s:g} s")
     _check_neighbours(db, run.id, seq, chunk)
     ins = (pg_insert if db.get_bind().dialect.name == "postgresql" else sqlite_insert)(RunChunk)
     res = db.execute(ins.values(run_id=run.id, seq=seq, n_samples=chunk.n_samples,
@@ -310,10 +310,10 @@ def _check_neighbours(db: Session, run_id: int, seq: int, chunk: store.PackedChu
     for r in rows:
         if r.seq == seq - 1 and not chunk.t0_s > r.t1_s:
             raise InvalidError(f"chunk {seq} starts at t_s={chunk.t0_s:g}, not after the end of "
-                          f"chunk {seq - 1} (t_s={r.t1_s:g})")
+                               f"chunk {seq - 1} (t_s={r.t1_s:g})")
         if r.seq == seq + 1 and not chunk.t1_s < r.t0_s:
             raise InvalidError(f"chunk {seq} ends at t_s={chunk.t1_s:g}, not before the start of "
-                          f"chunk {seq + 1} (t_s={r.t0_s:g})")
+                               f"chunk {seq + 1} (t_s={r.t0_s:g})")
 
 
 def finish_run(db: Session, *, run: Run, report: dict[str, Any]) -> Run:
@@ -334,7 +334,7 @@ def finish_run(db: Session, *, run: Run, report: dict[str, Any]) -> Run:
         raise InvalidError("rho_result belongs to rho tests only")
     if run.n_chunks > report["n_chunks"] or run.n_samples > report["n_samples"]:
         raise InvalidError(f"the report says {report['n_chunks']} chunks / {report['n_samples']} "
-                      f"samples but {run.n_chunks} / {run.n_samples} are stored already")
+                           f"samples but {run.n_chunks} / {run.n_samples} are stored already")
     run.finish_report = report
     run.stop_cause = report.get("stop_cause")
     run.stop_t_s = report.get("stop_t_s")

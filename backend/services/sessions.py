@@ -40,7 +40,7 @@ def step_conflict(session: TherapySession, wanted: str) -> ConflictError:
     """The 409 for an action of state ``wanted`` while the session is elsewhere."""
     nxt = NEXT_ACTION[session.state].format(id=session.id)
     return ConflictError(f"session {session.id} is at step '{session.state}', not '{wanted}': "
-                    f"next, {nxt}", state=session.state, next_step=session.state)
+                         f"next, {nxt}", state=session.state, next_step=session.state)
 
 
 def require_state(session: TherapySession, state: str) -> None:
@@ -72,7 +72,7 @@ def create_session(
         TherapySession.patient_id == patient.id, TherapySession.state != "closed"))
     if open_one:
         raise ConflictError(f"session {open_one} of patient {patient.code} is still open: close it "
-                       "first", session_id=open_one)
+                            "first", session_id=open_one)
     number = (db.scalar(select(func.max(TherapySession.number))
                         .where(TherapySession.patient_id == patient.id)) or 0) + 1
     session = TherapySession(patient_id=patient.id, number=number, clinician_id=clinician_id,
@@ -142,7 +142,7 @@ def _no_active_run(db: Session, session: TherapySession, action: str) -> None:
                                             Run.status.in_(ACTIVE_RUN_STATES)).limit(1))
     if active:
         raise ConflictError(f"run {active} of session {session.id} is not finished: stop or finish "
-                       f"it before you {action}", run_id=active)
+                            f"it before you {action}", run_id=active)
 
 
 def set_rho(
@@ -158,10 +158,10 @@ def set_rho(
     upper = rho_max_us if pw_upper_us is None else pw_upper_us
     if not 0 < rho_min_us < rho_max_us <= STIMULATOR_PW_LIMIT_US:
         raise InvalidError(f"need 0 < rho_min_us < rho_max_us <= {STIMULATOR_PW_LIMIT_US:g}, got "
-                      f"{rho_min_us:g} and {rho_max_us:g}")
+                           f"{rho_min_us:g} and {rho_max_us:g}")
     if not rho_min_us < upper <= STIMULATOR_PW_LIMIT_US:
         raise InvalidError(f"pw_upper_us must be in (rho_min_us, {STIMULATOR_PW_LIMIT_US:g}], "
-                      f"got {upper:g}")
+                           f"got {upper:g}")
     session.rho_min_us, session.rho_max_us, session.pw_upper_us = rho_min_us, rho_max_us, upper
     first = needs_identification(db, patient_id=session.patient_id)
     session.state = "identification" if first else "tuning"
@@ -195,9 +195,9 @@ def complete_tuning(db: Session, *, session: TherapySession,
                                              TuningResult.chosen_gains.is_not(None))))
     if not chosen and not allow_without_tuned_gains:
         raise ConflictError(f"session {session.id}: no tuned gains chosen yet; choose a candidate "
-                       "(POST /api/v1/tuning-results/{id}/choose) or pass "
-                       "allow_without_tuned_gains=true to run empirical gains only",
-                       state=session.state, next_step="tuning")
+                            "(POST /api/v1/tuning-results/{id}/choose) or pass "
+                            "allow_without_tuned_gains=true to run empirical gains only",
+                            state=session.state, next_step="tuning")
     session.state = "controlled"
     db.flush()
     return session
