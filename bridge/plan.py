@@ -93,6 +93,10 @@ class RunPlan:
         except (TypeError, ValueError) as exc:
             raise PlanRefusedError(f"invalid plan: {exc}") from None
         plan.check(config)
+        try:
+            build_program(plan)  # the science core's own checks (gains, a too-short schedule, ...)
+        except ValueError as exc:
+            raise PlanRefusedError(f"invalid plan: {exc}") from None
         return plan
 
     def check(self, config: SafetyConfig) -> None:

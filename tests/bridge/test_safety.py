@@ -72,6 +72,17 @@ def test_unconfirmed_plan_is_refused() -> None:
     assert RunPlan.from_json(controlled_plan(confirmed=True)).run_id == 1
 
 
+def test_plan_the_science_core_rejects_is_refused_not_crashed() -> None:
+    # an identification run shorter than one 4 s PW level: refused with the core's reason
+    plan = controlled_plan(kind="identification", reference=None, gains=None, ts_s=0.02,
+                           rho_min_us=120.0, rho_max_us=200.0, seed=3, duration_s=2.0)
+    with pytest.raises(PlanRefusedError, match="invalid plan"):
+        RunPlan.from_json(plan)
+    with pytest.raises(PlanRefusedError, match="alpha1"):
+        RunPlan.from_json(controlled_plan(gains={"alpha1": -1.0, "alpha2": 2.0, "ks": 30.0,
+                                                 "beta": 5.0}))
+
+
 @pytest.mark.parametrize("field_name, value", [("current_ma", 200.0), ("frequency_hz", 0.0)])
 def test_plan_with_unsafe_current_or_frequency_is_refused(field_name: str, value: float) -> None:
     with pytest.raises(PlanRefusedError, match=field_name):
