@@ -22,6 +22,8 @@ def register(sub: Any) -> None:
                    help="worker processes (default: one per core); results do not depend on it")
     p.add_argument("--no-compare", action="store_true",
                    help="skip the current-session-only model of later sessions")
+    p.add_argument("--oracle", action="store_true",
+                   help="diagnostic: also tune on the plant itself (a perfect model); slower")
     p.set_defaults(func=run)
 
 
@@ -38,7 +40,8 @@ def run(args: argparse.Namespace) -> int:
         print("nmes study: --seed must be >= 0", file=sys.stderr)
         return 2
     subjects = cohort(args.seed, quick=args.quick)
-    options = SessionOptions(compare_current_only=not args.no_compare)
+    options = SessionOptions(compare_current_only=not args.no_compare,
+                             plant_oracle=args.oracle)
     print(f"In-silico study, seed {args.seed}: {len(subjects)} subjects, "
           f"{sum(s.sessions for s in subjects)} sessions")
 
@@ -55,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
     study = run_study(subjects, workers=args.workers, options=options, progress=progress)
     command = "nmes study" + (" --quick" if args.quick else "") + f" --seed {args.seed}"
     meta = {"title": f"virtual cohort, seed {args.seed}" + (" (quick)" if args.quick else ""),
-            "command": command + (" --no-compare" if args.no_compare else ""),
+            "command": command + (" --no-compare" if args.no_compare else "")
+            + (" --oracle" if args.oracle else ""),
             "seed": args.seed, "quick": args.quick, "workers": study.workers,
             "elapsed_s": study.elapsed_s,
             "subjects": [{"name": s.name, "condition": s.condition, "sessions": s.sessions,
@@ -67,7 +71,9 @@ def run(args: argparse.Namespace) -> int:
         ratio = d["ratio_tuned_to_empirical"]
         print(f"{ref}: mean RMSE empirical {_fmt(e['mean_rmse_deg'])} deg "
               f"(NC {e['nc']}/{e['runs']}) -> tuned {_fmt(t['mean_rmse_deg'])} deg "
-              f"(NC {t['nc']}/{t['runs']}), ratio {_fmt(ratio)}")
+              f"(NC {t['nc']}/{t['runs']}), ratio {_fmt(ratio)}"
+              + (f"; tuned on the plant itself {_fmt(d['plant_oracle']['mean_rmse_deg'])} deg"
+                 if "plant_oracle" in d else ""))
     print(f"wrote {paths['markdown']}, {paths['json']}, {paths['html']} "
           f"({study.elapsed_s:.0f} s, {study.workers} workers)")
     return 0

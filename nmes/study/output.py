@@ -37,7 +37,9 @@ def _section_tables(sessions: Sequence[Summary]) -> list[tuple[str, str, list[st
          tables.GAINS_HEADER, tables.gains_rows(sessions)),
         ("comparison", "Past-data model vs current-session model (the paper's future work)",
          tables.COMPARISON_HEADER, tables.comparison_rows(sessions)),
-    ]
+    ] + ([("oracle", "Diagnostic: the IGA on the plant itself (a perfect model)",
+           tables.ORACLE_HEADER, tables.oracle_rows(sessions))]
+         if any(s.get("plant_oracle") for s in sessions) else [])
 
 
 NOTES = """\
@@ -99,6 +101,10 @@ def subject_sections(outcomes: Sequence[SessionOutcome]) -> list[Section]:
             figs += [_run_figure(o.comparison.runs[ref], f"{ref}, current-only model's gains "
                                                          "(counterfactual run)")
                      for ref in REFERENCES if ref in o.comparison.runs]
+        if o.oracle is not None:
+            figs += [_run_figure(o.oracle[ref], f"{ref}, gains tuned on the plant itself "
+                                                "(diagnostic run)")
+                     for ref in REFERENCES if ref in o.oracle]
         ident = o.model.report
         fr = "-" if ident is None else f"{ident.free_run['rmse_deg']:.2f} deg"
         body = (f"<p>rho_min {o.rho.rho_min_us:.0f} us, rho_max {o.rho.rho_max_us:.0f} us, "

@@ -1,7 +1,7 @@
 """Run the whole study: subjects are independent, so a process pool runs them side by side.
 
 Results do not depend on the number of workers: each subject is a function of its seed, torch
-trains with one thread everywhere (:func:`~nmes.study.session.single_torch_thread`), and the
+trains with one thread everywhere (``nmes.identification.training.TORCH_THREADS``), and the
 numba kernel's rows are independent of its thread count.
 """
 

@@ -28,8 +28,7 @@ from __future__ import annotations
 
 import copy
 import time
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -42,7 +41,7 @@ from nmes.metrics import RunMetrics, run_metrics
 from nmes.plant import VirtualKnee
 from nmes.protocols import ControlledRun, IdentificationRun, RhoResult, execute, run_rho_tests
 from nmes.recordings import Recording
-from nmes.simulation import simulate_closed_loop
+from nmes.simulation import closed_loop_cost, simulate_closed_loop, transient_s_of
 from nmes.study.cohort import (
     REST_BETWEEN_RUNS_S,
     SubjectSpec,
@@ -51,7 +50,7 @@ from nmes.study.cohort import (
     empirical_gains,
     session_seeds,
 )
-from nmes.tuning import TuningResult, tune_iga
+from nmes.tuning import DEFAULT_BOX, TuningResult, preset_settings, run_iga, tune_iga
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -68,6 +67,10 @@ ROLES = (ROLE_RHO_TEST, ROLE_IDENTIFICATION, ROLE_TUNED, ROLE_EMPIRICAL,
          ROLE_COMPARISON_IDENTIFICATION, ROLE_COMPARISON_TUNED)
 """Roles of a session's recordings. Only identification, tuned and empirical are history
 (:attr:`SessionOutcome.history`); the comparison runs exist for the study's comparison only."""
+
+_RUN_ROLE = {"tuned": ROLE_TUNED, "empirical": ROLE_EMPIRICAL,
+             "current_only": ROLE_COMPARISON_TUNED, "plant_oracle": "plant_oracle"}
+"""Role (and name part) of a controlled run by gain set; the last two run on knee copies."""
 
 KEPT_CANDIDATE_TRAJECTORIES = 3
 """Candidates per tuning whose simulated trajectories are kept (the rest keep gains and costs):
@@ -87,6 +90,10 @@ class SessionOptions:
     run_s, identification_s : length of the controlled runs and of the identification run (s);
         default the protocol's (60 s / 30 s SCI, and 60 s / 40 s). Shorter runs are for tests
         and quick demos; the study uses the defaults.
+    plant_oracle : diagnostic: also run the IGA (``first-session`` preset) with the plant itself
+        as the model, on copies of the knee taken just before each tuned run, and run its best
+        gains on such a copy. What the tuning would give with a perfect model: it separates the
+        model's share of the tracking error from that of the objective and of the plant.
     """
 
     identification_config: Any = "default"
@@ -94,6 +101,7 @@ class SessionOptions:
     rest_s: float = REST_BETWEEN_RUNS_S
     run_s: float | None = None
     identification_s: float | None = None
+    plant_oracle: bool = False
 
 
 @dataclass(frozen=True)
@@ -159,6 +167,8 @@ class SessionOutcome:
     tuned_gains, empirical : the gains run per reference, and the session's empirical set.
     runs : the four controlled runs in the order they were made.
     comparison : the current-only model (later sessions with ``compare_current_only``).
+    oracle : per reference, the run of the gains the IGA finds on the plant itself (with
+        ``plant_oracle``), on a copy of the knee in the state of the real tuned run.
     elapsed_s : wall time of the session's computation (s); not part of the results.
     """
 
@@ -176,6 +186,7 @@ class SessionOutcome:
     empirical: RiseGains
     runs: list[RunOutcome]
     comparison: CurrentOnlyComparison | None
+    oracle: dict[str, RunOutcome] | None = None
     elapsed_s: float = 0.0
 
     @property
@@ -227,31 +238,6 @@ def run_order(session_index: int) -> list[tuple[str, str]]:
     return [("sine", first), ("sine", second), ("step", second), ("step", first)]
 
 
-@contextmanager
-def single_torch_thread() -> Iterator[None]:
-    """Train with one torch thread, whatever ``nmes.identification`` would choose.
-
-    Measured on this 2-core machine shared with other work: training the default model on one
-    identification run took about 4 s with one thread and 30-65 s with two (the threads spin
-    against each other and the other processes). One thread also makes a model independent of
-    whether the study runs serially or in a worker pool (float reductions depend on the thread
-    count). ``nmes.identification.training.set_threads`` offers no way to ask for fewer threads,
-    so it is swapped for the duration.
-    """
-    import torch
-
-    from nmes.identification import training
-
-    original = training.set_threads
-    previous = torch.get_num_threads()
-    training.set_threads = lambda: torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        training.set_threads = original
-        torch.set_num_threads(previous)
-
-
 def _name(subject: str, session_index: int, role: str, reference: str | None = None) -> str:
     parts = [subject, f"s{session_index + 1}", role] + ([reference] if reference else [])
     return "-".join(parts)
@@ -288,8 +274,7 @@ class _Context:
         tuner has it already (its reference-path re-simulation); otherwise it is simulated.
         """
         on = self.knee if knee is None else knee
-        role = {"tuned": ROLE_TUNED, "empirical": ROLE_EMPIRICAL}.get(gain_set,
-                                                                       ROLE_COMPARISON_TUNED)
+        role = _RUN_ROLE[gain_set]
         controller = RiseController(*gains.as_tuple(), pw0_us=self.rho.rho_min_us,
                                     pw_upper_us=self.pw_upper_us)
         rec = execute(ControlledRun(controller, reference, self.condition, self.options.run_s),
@@ -313,6 +298,28 @@ def _tune(model: TrainedModel, ctx: _Context, preset: str, seed: int
                                 pw_upper_us=ctx.pw_upper_us, preset=preset, seed=seed + i,
                                 duration_s=ctx.options.run_s))
             for i, ref in enumerate(REFERENCES)}
+
+
+def _plant_oracle(ctx: _Context, model: TrainedModel, reference: str, order: int,
+                  seed: int) -> RunOutcome:
+    """IGA with the knee itself as the model: each gain set runs on a fresh copy of the knee."""
+    transient_s = transient_s_of(reference)
+
+    def cost(genes: FloatArray) -> FloatArray:
+        out = []
+        for g in np.atleast_2d(genes):
+            rec = execute(ControlledRun(RiseController(*g, pw0_us=ctx.rho.rho_min_us,
+                                                       pw_upper_us=ctx.pw_upper_us),
+                                        reference, ctx.condition, ctx.options.run_s),
+                          copy.deepcopy(ctx.knee))
+            out.append(closed_loop_cost(rec.t_s, rec.ref_deg, rec.angle_deg,
+                                        transient_s).cost[0])
+        return np.array(out)
+
+    genes, _costs = run_iga(cost, DEFAULT_BOX, preset_settings("first-session"),
+                            np.random.default_rng(seed))
+    return ctx.controlled(model, reference, "plant_oracle", RiseGains(*map(float, genes[0])),
+                          order, knee=copy.deepcopy(ctx.knee))
 
 
 def simulate_session(
@@ -368,10 +375,9 @@ def simulate_session(
         knee.rest(opts.rest_s)
 
     train_recs = [ident] if first and ident is not None else past
-    with single_torch_thread():
-        model = train(train_recs, opts.identification_config, seed=seeds["train"])
-        current = (train([ident], opts.identification_config, seed=seeds["train"])
-                   if not first and ident is not None else None)
+    model = train(train_recs, opts.identification_config, seed=seeds["train"])
+    current = (train([ident], opts.identification_config, seed=seeds["train"])
+               if not first and ident is not None else None)
     preset = "first-session" if first else "later-session"
     tuning = _tune(model, ctx, preset, seeds["tune"])
     tuned = {ref: tuning[ref].best.gains for ref in REFERENCES}
@@ -383,7 +389,10 @@ def simulate_session(
 
     emp = empirical_gains(session_index)
     runs: list[RunOutcome] = []
+    oracle: dict[str, RunOutcome] | None = {} if opts.plant_oracle else None
     for order, (ref, gain_set) in enumerate(run_order(session_index)):
+        if gain_set == "tuned" and oracle is not None:
+            oracle[ref] = _plant_oracle(ctx, model, ref, order, seeds["tune"])
         if gain_set == "tuned" and comparison is not None:
             twin = copy.deepcopy(knee)  # same state and noise draws as the real tuned run
             comparison.runs[ref] = ctx.controlled(
@@ -396,16 +405,15 @@ def simulate_session(
             runs.append(ctx.controlled(model, ref, gain_set, emp, order))
 
     tuned_recs = [r.recording for r in runs if r.gain_set == "tuned"]
-    with single_torch_thread():
-        model.report = evaluate(model, train_recs, tuned_recs)
-        fit_report = evaluate(model, train_recs, train_recs)
-        if comparison is not None and ident is not None:
-            comparison.model.report = evaluate(comparison.model, [ident], tuned_recs)
+    model.report = evaluate(model, train_recs, tuned_recs)
+    fit_report = evaluate(model, train_recs, train_recs)
+    if comparison is not None and ident is not None:
+        comparison.model.report = evaluate(comparison.model, [ident], tuned_recs)
     return SessionOutcome(
         subject=subject, condition=condition, session_index=session_index,
         days_since_previous=days_since_previous, rho=rho, pw_upper_us=ctx.pw_upper_us,
         recordings=ctx.recordings, model=model, fit_report=fit_report, tuning=tuning,
-        tuned_gains=tuned, empirical=emp, runs=runs, comparison=comparison,
+        tuned_gains=tuned, empirical=emp, runs=runs, comparison=comparison, oracle=oracle,
         elapsed_s=time.perf_counter() - started,
     )
 

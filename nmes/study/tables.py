@@ -96,6 +96,8 @@ def session_summary(outcome: SessionOutcome) -> Summary:
                                         for c in t.candidates]}
                    for ref, t in o.tuning.items()},
         "current_only": comparison,
+        "plant_oracle": (None if o.oracle is None
+                         else {ref: run_summary(r) for ref, r in o.oracle.items()}),
         "elapsed_s": o.elapsed_s,
     }
 
@@ -275,6 +277,11 @@ def headline(sessions: Sequence[Summary]) -> dict[str, dict[str, Any]]:
             "past_data_nc": sum(v is None for v in past),
             "current_only_nc": sum(v is None for v in cur),
         }
+        oracle = [s["plant_oracle"][ref]["rmse_deg"] for s in sessions
+                  if s.get("plant_oracle") and ref in s["plant_oracle"]]
+        if oracle:
+            d["plant_oracle"] = {"runs": len(oracle), "nc": sum(v is None for v in oracle),
+                                 "mean_rmse_deg": _mean(oracle)}
         out[ref] = d
     return out
 
@@ -298,3 +305,25 @@ def headline_rows(h: dict[str, dict[str, Any]]) -> list[list[str]]:
 
 HEADLINE_HEADER = ["reference", "empirical RMSE mean (std, deg)", "tuned RMSE mean (std, deg)",
                    "tuned / empirical", "empirical NC", "tuned NC"]
+
+
+ORACLE_HEADER = ["Ind.", "Sess.", "sine empirical (deg)", "sine tuned on model (deg)",
+                 "sine tuned on plant (deg)", "step empirical (deg)",
+                 "step tuned on model (deg)", "step tuned on plant (deg)"]
+
+
+def oracle_rows(sessions: Sequence[Summary]) -> list[list[str]]:
+    """Diagnostic: RMSE of the empirical, model-tuned and plant-tuned (perfect model) gains."""
+    rows = []
+    for name, group in _by_subject(sessions):
+        for s in group:
+            oracle = s.get("plant_oracle")
+            if not oracle:
+                continue
+            row = [name, s["label"]]
+            for ref in REFERENCES:
+                row += [fmt(metric(s, ref, "empirical", "rmse_deg")),
+                        fmt(metric(s, ref, "tuned", "rmse_deg")),
+                        fmt(oracle.get(ref, {}).get("rmse_deg"))]
+            rows.append(row)
+    return rows

@@ -290,6 +290,26 @@ def test_quick_study_tuned_gains_beat_the_empirical_ones(tmp_path: Path,
     assert "ratio" in capsys.readouterr().out
 
 
+@pytest.mark.slow
+def test_plant_oracle_tunes_on_copies_of_the_knee_without_touching_the_session() -> None:
+    options = replace(TINY_OPTIONS, plant_oracle=True)
+    with_oracle = simulate_session(VirtualKnee.from_preset("sci", 5), subject="P9",
+                                   session_index=0, seed=5, options=options)
+    plain = simulate_session(VirtualKnee.from_preset("sci", 5), subject="P9", session_index=0,
+                             seed=5, options=TINY_OPTIONS)
+    assert with_oracle.oracle is not None and plain.oracle is None
+    assert set(with_oracle.oracle) == {"sine", "step"}
+    for ref, run in with_oracle.oracle.items():
+        real = with_oracle.run(ref, "tuned")
+        assert run.order == real.order and run.metrics.duration_s == real.metrics.duration_s
+        np.testing.assert_array_equal(real.recording.angle_deg,
+                                      plain.run(ref, "tuned").recording.angle_deg)
+    assert [r.role for r in with_oracle.recordings] == [r.role for r in plain.recordings]
+    summary = session_summary(with_oracle)
+    assert set(summary["plant_oracle"]) == {"sine", "step"}
+    assert tables.oracle_rows([summary])[0][:2] == ["P9", "i"]
+
+
 def test_replace_keeps_subject_spec_validation() -> None:
     with pytest.raises(ValueError, match="sessions"):
         replace(SubjectSpec("H1", "healthy", 1, 1), sessions=0)
