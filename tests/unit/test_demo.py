@@ -13,7 +13,7 @@ def test_demo_runs_a_whole_session_and_writes_the_report(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "demo.html"
-    assert main(["demo", "--condition", "sci", "--seed", "2", "--out", str(out)]) == 0
+    assert main(["demo", "--offline", "--condition", "sci", "--seed", "2", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "rho tests:" in printed and "identification run: 40 s" in printed
     assert printed.count("RMSE") == 4  # sine and step, empirical and tuned

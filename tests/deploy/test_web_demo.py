@@ -1,0 +1,133 @@
+"""``nmes demo``: the whole platform starts, serves the seeded clinic, and Ctrl-C stops it all."""
+
+from __future__ import annotations
+
+import re
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from tests.deploy.conftest import REPO_ROOT, base_env, free_port, nmes
+
+pytestmark = pytest.mark.slow
+
+READY_LINE = re.compile(r"NMES-RISE demo ready at (http://\S+?)/? ")
+CREDENTIALS = re.compile(r"^\s+(clinician|admin)\s+: (\S+) / (\S+)$", re.MULTILINE)
+START_TIMEOUT_S = 240.0
+
+
+def _children(pid: int) -> list[int]:
+    """Processes whose parent is ``pid`` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _start(data_dir: Path, port: int, log: Path) -> tuple[subprocess.Popen[bytes], str]:
+    """Start ``nmes demo`` and wait for its banner; (process, everything it printed)."""
+    out = open(log, "wb")  # noqa: SIM115  (closed with the process)
+    proc = subprocess.Popen(nmes("demo", "--data-dir", str(data_dir), "--port", str(port)),
+                            cwd=REPO_ROOT, env=base_env(), stdin=subprocess.DEVNULL, stdout=out,
+                            stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while time.monotonic() < deadline:
+        printed = log.read_text(errors="replace")
+        if "Ctrl-C stops" in printed:
+            return proc, printed
+        if proc.poll() is not None:
+            break
+        time.sleep(0.5)
+    proc.kill()
+    raise AssertionError(f"no banner from nmes demo:\n{log.read_text(errors='replace')}")
+
+
+def _interrupt(proc: subprocess.Popen[bytes]) -> tuple[int, list[int]]:
+    """SIGINT the demo as Ctrl-C would; (exit code, children it had)."""
+    children = _children(proc.pid)
+    proc.send_signal(signal.SIGINT)
+    return proc.wait(timeout=90), children
+
+
+def _login(client: httpx.Client, printed: str, role: str) -> dict[str, str]:
+    creds = {r: (u, p) for r, u, p in CREDENTIALS.findall(printed)}
+    username, password = creds[role]
+    r = client.post("/api/v1/auth/login", json={"username": username, "password": password})
+    assert r.status_code == 200, r.text
+    return dict(r.json()["user"])
+
+
+def test_demo_serves_the_seeded_clinic_and_ctrl_c_stops_everything(tmp_path: Path) -> None:
+    data_dir, port = tmp_path / "demo", free_port()
+    proc, printed = _start(data_dir, port, tmp_path / "demo-1.log")
+    try:
+        url = READY_LINE.search(printed)
+        assert url is not None, printed
+        assert url.group(1) == f"http://127.0.0.1:{port}"
+        with httpx.Client(base_url=url.group(1), timeout=30) as client:
+            login_page = client.get("/login")
+            assert login_page.status_code == 200 and "password" in login_page.text.lower()
+            ready = client.get("/readyz")
+            assert ready.status_code == 200 and ready.json()["status"] == "ok"
+            assert _login(client, printed, "clinician")["role"] == "clinician"
+            by_code = {p["code"]: p for p in client.get("/api/v1/patients").json()["items"]}
+            assert set(by_code) == {"H1", "H2", "P1", "P2"}
+            h1 = by_code["H1"]["id"]
+            history = client.get(f"/patients/{h1}/history")
+            assert history.status_code == 200
+            assert all(f"S{n}" in history.text for n in (1, 2, 3))
+            # every past session is closed, with finished controlled runs that have metrics
+            sessions = client.get(f"/api/v1/patients/{h1}/sessions").json()
+            assert [s["number"] for s in sessions] == [1, 2, 3]
+            for s in sessions:
+                assert s["state"] == "closed"
+                runs = client.get(f"/api/v1/sessions/{s['id']}/runs").json()
+                controlled = [r for r in runs if r["kind"] == "controlled"]
+                assert len(controlled) == 4
+                assert all(r["status"] == "completed" and r["metrics"]["rmse_deg"] > 0
+                           for r in controlled)
+            # the simulated bridge reaches the API with the token the demo gave it
+            _login(client, printed, "admin")
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline:
+                devices = client.get("/api/v1/devices").json()
+                if devices and devices[0]["last_seen_at"]:
+                    break
+                time.sleep(0.5)
+            assert devices[0]["last_seen_at"], devices
+    finally:
+        code, children = _interrupt(proc)
+    assert code == 0, (tmp_path / "demo-1.log").read_text()
+    assert len(children) >= 3, children  # API, worker, bridge
+    assert not [c for c in children if _alive(c)]
+    assert "stopped: api (exit 0), worker (exit 0), bridge (exit 0)" in \
+        (tmp_path / "demo-1.log").read_text()
+
+    # a second start reuses the data: no new simulation, the same patients
+    proc, printed = _start(data_dir, port, tmp_path / "demo-2.log")
+    try:
+        assert "seeded before" in printed and "seeding" not in printed
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
+            _login(client, printed, "clinician")
+            assert client.get("/api/v1/patients").json()["total"] == 4
+    finally:
+        code, _ = _interrupt(proc)
+    assert code == 0
+
