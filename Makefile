@@ -3,32 +3,52 @@ PY ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+DEV_STAMP := $(VENV)/.installed-dev
 # The CPU build of torch lies on this kind of machine's disk; elsewhere pip finds it on PyPI.
+# torch goes in first, pinned, so that nothing later can pull a CUDA build.
 TORCH_WHEELS := $(wildcard /opt/wheels)
+PIP := $(BIN)/pip install -q $(if $(TORCH_WHEELS),--find-links $(TORCH_WHEELS))
 
-.PHONY: install demo test test-fast lint clean
+.PHONY: install install-dev demo test test-fast test-postgres lint clean
 
+# the runtime (what `make demo` needs); the dev tools come on top for `make test`
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q $(if $(TORCH_WHEELS),--find-links $(TORCH_WHEELS)) "torch==2.13.0"
-	$(BIN)/pip install -q $(if $(TORCH_WHEELS),--find-links $(TORCH_WHEELS)) -e ".[dev]"
+	$(PIP) "torch==2.13.0"
+	$(PIP) -e .
 	touch $(STAMP)
 
+$(DEV_STAMP): $(STAMP)
+	$(PIP) -e ".[dev]"
+	touch $(DEV_STAMP)
+
 install: $(STAMP)
+
+install-dev: $(DEV_STAMP)
 
 demo: $(STAMP)
 	$(BIN)/nmes demo
 
-test: $(STAMP)
+test: $(DEV_STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 	$(BIN)/pytest -n 2 -q
 
-test-fast: $(STAMP)
+test-fast: $(DEV_STAMP)
 	$(BIN)/pytest -q -m "not slow and not postgres and not browser"
 
-lint: $(STAMP)
+# The PostgreSQL + Redis tier (servers on 127.0.0.1; see .ci/run and docs/deploy.md)
+NMES_TEST_DATABASE_URL ?= postgresql+psycopg://postgres@127.0.0.1:5432/test
+NMES_TEST_REDIS_URL ?= redis://127.0.0.1:6379/0
+test-postgres: $(DEV_STAMP)
+	NMES_TEST_DATABASE_URL=$(NMES_TEST_DATABASE_URL) NMES_TEST_REDIS_URL=$(NMES_TEST_REDIS_URL) \
+		$(BIN)/pytest -n 2 -q -m "not browser" tests/api
+	NMES_TEST_DATABASE_URL=$(NMES_TEST_DATABASE_URL) NMES_TEST_REDIS_URL=$(NMES_TEST_REDIS_URL) \
+		$(BIN)/pytest -n 2 -q -m postgres --ignore=tests/api tests; \
+		code=$$?; [ $$code -eq 0 ] || [ $$code -eq 5 ]
+
+lint: $(DEV_STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 
