@@ -8,7 +8,9 @@ PW regressor PW(j) is **the PW delivered at controller tick R j**, the first tic
 interval [j, j + 1): that is the sample a controlled run recorded at 0.005 s contains when
 ``nmes.identification`` resamples it to the model's Ts by point sampling, so the model sees in
 simulation the same kind of PW it was trained on. The PWs of ticks R j + 1 .. R j + R - 1 do not
-reach the model. The run starts at rest: theta(0) = 0 and every PW and angle lag is 0.
+reach the model. The run starts at rest: theta(0) = 0 and every PW and angle lag is 0. A model
+with a time input (``NarxMlp.time_input``) predicting theta(j) gets t = j ``model.ts_s``, the
+run time of model instant j, as in ``NarxMlp.free_run``.
 
 Two paths compute the same loop:
 
@@ -192,9 +194,11 @@ def _simulate_reference(
     ctrl = RiseControllerBatch(gains, pw0_us=pw0_us, pw_upper_us=pw_upper_us, ts_s=ts_s,
                                tau_s=tau_s)
     ref_rad = np.deg2rad(ref_deg)
-    # Regressor columns: PW(j-1) .. PW(j-m), then theta(j-1) .. theta(j-n); at rest, all 0.
+    # Regressor columns: PW(j-1) .. PW(j-m), then theta(j-1) .. theta(j-n); at rest, all 0;
+    # then the run time of instant j for a model with a time input.
     x = np.zeros((b, model.n_inputs))
     m = model.pw_lags
+    n_lag = m + model.angle_lags
     theta = np.zeros(b)
     angle = np.empty((b, n))
     pw_out = np.empty((b, n))
@@ -203,6 +207,8 @@ def _simulate_reference(
             at_model_instant = k % ratio == 0
             if at_model_instant and k > 0:
                 # x holds PW(j-1..) and theta(j-1..): predict theta(j)
+                if model.time_input:
+                    x[:, -1] = (k // ratio) * model.ts_s
                 theta = model.predict(x)
                 theta[~(np.abs(theta) <= DIVERGED_DEG)] = np.nan
             angle[:, k] = theta
@@ -212,7 +218,7 @@ def _simulate_reference(
                 # Shift in the regressors of the next model step: PW(j) and theta(j).
                 x[:, 1:m] = x[:, 0:m - 1]
                 x[:, 0] = pw
-                x[:, m + 1:] = x[:, m:-1]
+                x[:, m + 1:n_lag] = x[:, m:n_lag - 1]
                 x[:, m] = theta
     return angle, pw_out
 
@@ -267,11 +273,12 @@ def _tanh_f32(x: Any) -> Any:  # pragma: no cover - compiled
 def _fast_kernel(  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
     gains, ref_rad, pw0_us, pw_upper_us, ts_s, tau_s, ratio, pw_lags,
     w1t, b1, w2, b2, x_mean, x_inv_std, y_mean, y_std, residual, exact_tanh, diverged_deg,
-    angle_out, pw_out,
+    time_input, model_ts_s, angle_out, pw_out,
 ):
     n_rows = gains.shape[0]
     n_ticks = ref_rad.shape[0]
     n_in, hidden = w1t.shape
+    n_lag = n_in - 1 if time_input else n_in
     for row in numba.prange(n_rows):
         a1, a2, ks, beta = gains[row, 0], gains[row, 1], gains[row, 2], gains[row, 3]
         x = np.zeros(n_in, dtype=w1t.dtype)
@@ -286,6 +293,8 @@ def _fast_kernel(  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
         for k in range(n_ticks):
             at_model_instant = k % ratio == 0
             if at_model_instant and k > 0 and alive:
+                if time_input:
+                    x[n_in - 1] = (k // ratio) * model_ts_s
                 for i in range(n_in):
                     z[i] = (x[i] - x_mean[i]) * x_inv_std[i]
                 for h in range(hidden):
@@ -324,7 +333,7 @@ def _fast_kernel(  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
                 for i in range(pw_lags - 1, 0, -1):
                     x[i] = x[i - 1]
                 x[0] = pw
-                for i in range(n_in - 1, pw_lags, -1):
+                for i in range(n_lag - 1, pw_lags, -1):
                     x[i] = x[i - 1]
                 x[pw_lags] = theta
 
@@ -394,7 +403,7 @@ def _simulate_fast(
     _fast_kernel(np.ascontiguousarray(gains), np.deg2rad(ref_deg), pw0_us, pw_upper_us, ts_s,
                  tau_s, ratio, model.pw_lags, fm.w1t, fm.b1, fm.w2, fm.b2, fm.x_mean,
                  fm.x_inv_std, fm.y_mean, fm.y_std, fm.residual, fm.exact_tanh, DIVERGED_DEG,
-                 angle, pw)
+                 bool(model.time_input), float(model.ts_s), angle, pw)
     return angle, pw
 
 

@@ -65,7 +65,7 @@ def build_dataset(recordings: Sequence[Recording],
     """
     cfg = resolve_config(config)
     return dataset_from_series([resample(r, cfg.ts_s) for r in recordings],
-                               cfg.pw_lags, cfg.angle_lags)
+                               cfg.pw_lags, cfg.angle_lags, cfg.time_input, cfg.ts_s)
 
 
 def training_set(runs: Sequence[tuple[Recording, str]]) -> list[Recording]:
@@ -179,7 +179,8 @@ def evaluate(model: TrainedModel, train: Sequence[Recording],
     narx, ts_s = model.narx, model.config.ts_s
     train_series = [resample(r, ts_s) for r in train]
     test_series = [resample(r, ts_s) for r in test]
-    data = dataset_from_series(test_series, narx.pw_lags, narx.angle_lags)
+    data = dataset_from_series(test_series, narx.pw_lags, narx.angle_lags, narx.time_input,
+                               ts_s)
     if len(data) == 0:
         raise ValueError("the test recordings are too short for the model's lags")
     one_step = narx.predict(data.X)
@@ -187,7 +188,8 @@ def evaluate(model: TrainedModel, train: Sequence[Recording],
     for s in test_series:
         if len(s) <= data.max_lag:
             continue
-        sim = free_run_series(narx, s.pw_us, s.angle_deg)[data.max_lag:]
+        t0_s = float(s.t_s[0]) if s.t_s is not None else 0.0
+        sim = free_run_series(narx, s.pw_us, s.angle_deg, t0_s)[data.max_lag:]
         sims.append(sim)
         measured = s.angle_deg[data.max_lag:]
         per_rec.append({"name": s.name, "free_run_rmse_deg": _rmse(measured, sim),

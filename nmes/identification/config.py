@@ -34,6 +34,8 @@ class IdentificationConfig:
     noise_std_deg : Gaussian noise added to the measured angle regressors during training.
     val_fraction : the newest part of the training data kept for early stopping (``free_run``).
     patience : passes without improvement of the validation free-run error before stopping.
+    time_input : append the run time of the predicted sample (s) to the regressors (a proxy
+        for fatigue, which makes the PW-angle relation drift within a run).
     """
 
     name: str
@@ -54,6 +56,7 @@ class IdentificationConfig:
     noise_std_deg: float = 0.0
     val_fraction: float = 0.15
     patience: int = 15
+    time_input: bool = False
 
     def __post_init__(self) -> None:
         if self.objective not in OBJECTIVES:

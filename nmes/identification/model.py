@@ -117,5 +117,5 @@ def _narx_from_dict(d: dict[str, Any]) -> NarxMlp:
     return NarxMlp(
         pw_lags=int(d["pw_lags"]), angle_lags=int(d["angle_lags"]), ts_s=float(d["ts_s"]),
         b2=float(d["b2"]), y_mean=float(d["y_mean"]), y_std=float(d["y_std"]),
-        residual=bool(d["residual"]), **arrays,
+        residual=bool(d["residual"]), time_input=bool(d.get("time_input", False)), **arrays,
     )

@@ -48,10 +48,12 @@ class NarxNet(torch.nn.Module):
     """One hidden tanh layer and a linear output, with the standardisation as buffers."""
 
     def __init__(self, pw_lags: int, angle_lags: int, hidden_units: int, residual: bool,
-                 norm: Standardisation) -> None:
+                 norm: Standardisation, time_input: bool = False) -> None:
         super().__init__()
         self.pw_lags, self.angle_lags, self.residual = pw_lags, angle_lags, residual
-        self.hidden = torch.nn.Linear(pw_lags + angle_lags, hidden_units, dtype=DTYPE)
+        self.time_input = time_input
+        n_in = pw_lags + angle_lags + int(time_input)
+        self.hidden = torch.nn.Linear(n_in, hidden_units, dtype=DTYPE)
         self.out = torch.nn.Linear(hidden_units, 1, dtype=DTYPE)
         self.x_mean: torch.Tensor
         self.x_std: torch.Tensor
@@ -60,7 +62,7 @@ class NarxNet(torch.nn.Module):
         self.y_mean, self.y_std = norm.y_mean, norm.y_std
 
     def forward_z(self, z: torch.Tensor) -> torch.Tensor:
-        """Standardised regressors (N, m + n) -> standardised output (N,)."""
+        """Standardised regressors (N, n_inputs) -> standardised output (N,)."""
         return self.out(torch.tanh(self.hidden(z))).squeeze(-1)
 
     def standardise(self, x: torch.Tensor) -> torch.Tensor:
@@ -73,7 +75,8 @@ class NarxNet(torch.nn.Module):
         return y + x[:, self.pw_lags] if self.residual else y
 
     def free_run(self, pw_us: torch.Tensor, angle_seed_deg: torch.Tensor,
-                 noise_deg: torch.Tensor | None = None) -> torch.Tensor:
+                 noise_deg: torch.Tensor | None = None,
+                 t_s: torch.Tensor | None = None) -> torch.Tensor:
         """Simulate a batch of sequences in parallel (free-run) mode.
 
         Parameters
@@ -81,6 +84,7 @@ class NarxNet(torch.nn.Module):
         pw_us : (B, T) measured PW per model sample.
         angle_seed_deg : (B, s) the first s = max(m, n) measured angles.
         noise_deg : optional (B, T) noise added to the simulated angle fed back (training only).
+        t_s : (B, T) run time of each sample (s); required with ``time_input``.
 
         Returns
         -------
@@ -90,12 +94,19 @@ class NarxNet(torch.nn.Module):
         s = max(m, n)
         T = pw_us.shape[1]
         w1 = self.hidden.weight
-        # The PW part of the first layer does not depend on the simulated state: one matmul.
+        # The PW (and time) part of the first layer does not depend on the simulated state:
+        # one matmul.
         pw_lagged = torch.stack([pw_us[:, s - 1 - i:T - 1 - i] for i in range(m)], dim=-1)
         pw_z = (pw_lagged - self.x_mean[:m]) / self.x_std[:m]
         pre = pw_z @ w1[:, :m].T + self.hidden.bias
-        w_th = w1[:, m:].T / self.x_std[m:, None]
-        b_th = (self.x_mean[m:] / self.x_std[m:]) @ w1[:, m:].T
+        if self.time_input:
+            if t_s is None:
+                raise ValueError("a model with a time input needs the run time of each sample")
+            t_z = (t_s[:, s:, None] - self.x_mean[-1]) / self.x_std[-1]
+            pre = pre + t_z * w1[:, -1]
+        ang = slice(m, m + n)
+        w_th = w1[:, ang].T / self.x_std[ang, None]
+        b_th = (self.x_mean[ang] / self.x_std[ang]) @ w1[:, ang].T
         w2 = self.out.weight[0] * self.y_std
         b2 = self.out.bias[0] * self.y_std + self.y_mean
         history = [angle_seed_deg[:, s - 1 - j] for j in range(n)]  # newest first
@@ -123,27 +134,31 @@ class NarxNet(torch.nn.Module):
             w2=arr(self.out.weight[0]), b2=bias,
             x_mean=arr(self.x_mean), x_std=arr(self.x_std),
             y_mean=float(self.y_mean), y_std=float(self.y_std), residual=self.residual,
+            time_input=self.time_input,
         )
 
 
-def free_run_series(narx: NarxMlp, pw_us: np.ndarray, angle_deg: np.ndarray) -> np.ndarray:
+def free_run_series(narx: NarxMlp, pw_us: np.ndarray, angle_deg: np.ndarray,
+                    t0_s: float = 0.0) -> np.ndarray:
     """Batched torch free run of one exported model over one measured sequence.
 
-    Equals ``narx.free_run(pw_us, angle_deg[:max(m, n)])`` to rounding, much faster for long
-    sequences; returns the full length with the seeds in front, like ``NarxMlp.free_run``.
+    Equals ``narx.free_run(pw_us, angle_deg[:max(m, n)], t0_s)`` to rounding, much faster for
+    long sequences; returns the full length with the seeds in front, like ``NarxMlp.free_run``.
     """
     s = max(narx.pw_lags, narx.angle_lags)
     net = net_from_narx(narx)
+    clock = t0_s + narx.ts_s * torch.arange(len(pw_us), dtype=DTYPE)[None]
     with torch.no_grad():
         sim = net.free_run(torch.as_tensor(pw_us, dtype=DTYPE)[None],
-                           torch.as_tensor(angle_deg[:s], dtype=DTYPE)[None])
+                           torch.as_tensor(angle_deg[:s], dtype=DTYPE)[None], t_s=clock)
     return np.concatenate((np.asarray(angle_deg[:s], dtype=np.float64), sim[0].numpy()))
 
 
 def net_from_narx(narx: NarxMlp) -> NarxNet:
     """Rebuild the torch network of an exported model."""
     norm = Standardisation(narx.x_mean, narx.x_std, narx.y_mean, narx.y_std)
-    net = NarxNet(narx.pw_lags, narx.angle_lags, narx.hidden_units, narx.residual, norm)
+    net = NarxNet(narx.pw_lags, narx.angle_lags, narx.hidden_units, narx.residual, norm,
+                  narx.time_input)
     with torch.no_grad():
         net.hidden.weight.copy_(torch.as_tensor(narx.w1, dtype=DTYPE))
         net.hidden.bias.copy_(torch.as_tensor(narx.b1, dtype=DTYPE))

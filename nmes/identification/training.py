@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from nmes.identification.config import IdentificationConfig
-from nmes.identification.dataset import Series, dataset_from_series, split_series
+from nmes.identification.dataset import Series, dataset_from_series, series_clock, split_series
 from nmes.identification.torch_narx import DTYPE, NarxNet, Standardisation, residual_target
 
 Progress = Callable[[int, float], None]
@@ -49,9 +49,9 @@ def fit(series: Sequence[Series], config: IdentificationConfig, seed: int,
                                                      config.val_fraction), min_len)
     else:
         train_part, val_part = [s for s in series if len(s) >= min_len], []
-    data = dataset_from_series(train_part, m, n)
+    data = dataset_from_series(train_part, m, n, config.time_input, config.ts_s)
     norm = Standardisation.fit(data, config.residual)
-    net = NarxNet(m, n, config.hidden_units, config.residual, norm)
+    net = NarxNet(m, n, config.hidden_units, config.residual, norm, config.time_input)
     if config.objective == "one_step":
         _fit_one_step(net, train_part, val_part, config, config.max_epochs, gen, progress, 0)
     else:
@@ -62,7 +62,8 @@ def fit(series: Sequence[Series], config: IdentificationConfig, seed: int,
 
 def _one_step_tensors(net: NarxNet, part: Sequence[Series],
                       config: IdentificationConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    data = dataset_from_series(part, config.pw_lags, config.angle_lags)
+    data = dataset_from_series(part, config.pw_lags, config.angle_lags, config.time_input,
+                               config.ts_s)
     target = residual_target(data) if config.residual else data.y
     z = net.standardise(torch.as_tensor(data.X, dtype=DTYPE))
     y = (torch.as_tensor(target, dtype=DTYPE) - net.y_mean) / net.y_std
@@ -79,7 +80,7 @@ def _fit_one_step(net: NarxNet, train_part: Sequence[Series], val_part: Sequence
     """Series-parallel training: full-batch L-BFGS on the standardised one-step MSE."""
     z, y = _one_step_tensors(net, train_part, config)
     z_val, y_val = _one_step_tensors(net, val_part, config) if val_part else (None, None)
-    noise_cols = slice(config.pw_lags, None)
+    noise_cols = slice(config.pw_lags, config.pw_lags + config.angle_lags)
     noise_scale = config.noise_std_deg / net.x_std[noise_cols]
     opt = torch.optim.LBFGS(net.parameters(), lr=1.0, max_iter=config.lbfgs_iter,
                             history_size=50, line_search_fn="strong_wolfe",
@@ -110,16 +111,22 @@ def _fit_one_step(net: NarxNet, train_part: Sequence[Series], val_part: Sequence
     stopper.restore()
 
 
-def _windows(part: Sequence[Series], length: int, stride: int, lag: int
-             ) -> tuple[torch.Tensor, torch.Tensor]:
-    """All windows of ``lag + length`` samples inside each recording, as (W, lag + length)."""
-    pw, theta = [], []
+def _windows(part: Sequence[Series], length: int, stride: int, lag: int, ts_s: float = 0.02
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """All windows of ``lag + length`` samples inside each recording, as (W, lag + length).
+
+    Returns PW, angle and the run time of each sample (for a model with a time input).
+    """
+    pw, theta, clock = [], [], []
     for s in part:
+        t = series_clock(s, ts_s)
         for start in range(0, len(s) - lag - length + 1, stride):
             pw.append(s.pw_us[start:start + lag + length])
             theta.append(s.angle_deg[start:start + lag + length])
+            clock.append(t[start:start + lag + length])
     return (torch.as_tensor(np.array(pw), dtype=FREE_RUN_DTYPE),
-            torch.as_tensor(np.array(theta), dtype=FREE_RUN_DTYPE))
+            torch.as_tensor(np.array(theta), dtype=FREE_RUN_DTYPE),
+            torch.as_tensor(np.array(clock), dtype=FREE_RUN_DTYPE))
 
 
 def _fit_free_run(net: NarxNet, train_part: Sequence[Series], val_part: Sequence[Series],
@@ -139,7 +146,7 @@ def _free_run_epochs(net: NarxNet, train_part: Sequence[Series], val_part: Seque
     lag = config.max_lag
     longest = max(len(s) for s in train_part) - lag
     length = max(1, min(config.window_samples, longest))
-    pw, theta = _windows(train_part, length, config.window_stride, lag)
+    pw, theta, clock = _windows(train_part, length, config.window_stride, lag, config.ts_s)
     longest_val = max((len(s) for s in val_part), default=0) - lag
     val_length = max(1, min(VALIDATION_CHUNK, longest_val))
     scale = float(net.x_std[config.pw_lags])  # angle std: the loss in standardised units
@@ -154,7 +161,7 @@ def _free_run_epochs(net: NarxNet, train_part: Sequence[Series], val_part: Seque
                 noise = torch.randn(batch.numel(), length, generator=gen,
                                     dtype=FREE_RUN_DTYPE) * config.noise_std_deg
             opt.zero_grad()
-            sim = net.free_run(pw[batch], theta[batch, :lag], noise)
+            sim = net.free_run(pw[batch], theta[batch, :lag], noise, clock[batch])
             loss = torch.mean(((sim - theta[batch, lag:]) / scale) ** 2)
             (loss + _penalty(net, config.weight_decay)).backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), GRAD_CLIP)
@@ -162,22 +169,24 @@ def _free_run_epochs(net: NarxNet, train_part: Sequence[Series], val_part: Seque
             total += float(loss.detach()) * batch.numel()
         if progress is not None:
             progress(first_epoch + epoch, total / order.numel())
-        if val_part and stopper.update(_free_run_mse(net, val_part, lag, val_length)):
+        if val_part and stopper.update(_free_run_mse(net, val_part, lag, val_length,
+                                                     config.ts_s)):
             break
     stopper.restore()
 
 
-def _free_run_mse(net: NarxNet, part: Sequence[Series], lag: int, length: int) -> float:
+def _free_run_mse(net: NarxNet, part: Sequence[Series], lag: int, length: int,
+                  ts_s: float = 0.02) -> float:
     """Mean squared free-run error (deg^2) over consecutive validation chunks, run as a batch.
 
     Each chunk of ``length`` samples is seeded with its measured angles: one batched run
     instead of a long sequential one keeps the check cheap at every epoch.
     """
-    pw, theta = _windows(part, length, length, lag)
+    pw, theta, clock = _windows(part, length, length, lag, ts_s)
     if pw.shape[0] == 0:
         return float("inf")
     with torch.no_grad():
-        sim = net.free_run(pw, theta[:, :lag])
+        sim = net.free_run(pw, theta[:, :lag], t_s=clock)
         err = float(torch.mean((sim - theta[:, lag:]) ** 2))
     return err if np.isfinite(err) else float("inf")
 

@@ -79,6 +79,20 @@ def test_resampling_to_the_model_ts(ts_s: float) -> None:
     np.testing.assert_allclose(ds.y, 3 * grid[1:] ** 2, atol=1e-9)
 
 
+def test_time_regressor_is_the_run_time_of_the_predicted_sample() -> None:
+    r = synthetic_run(0, 4.0)
+    cfg = IdentificationConfig(name="t", pw_lags=2, angle_lags=1, time_input=True)
+    ds = build_dataset([r], cfg)
+    plain = build_dataset([r], dataclasses.replace(cfg, time_input=False))
+    assert ds.X.shape == (plain.X.shape[0], 4)
+    np.testing.assert_array_equal(ds.X[:, :3], plain.X)
+    np.testing.assert_allclose(ds.X[:, 3], 0.02 * np.arange(2, 200), atol=1e-12)
+    # a piece cut from the middle of a run keeps the run's clock
+    _, (late,) = chronological_split([r], 0.25)
+    late_ds = build_dataset([late], cfg)
+    assert late_ds.X[0, 3] == pytest.approx(late.t_s[0] + 2 * 0.02)
+
+
 def test_coarser_recording_is_rejected() -> None:
     r = rec(0.05 * np.arange(10), np.ones(10), np.ones(10), "coarse")
     with pytest.raises(ValueError, match=r"coarse.*more coarsely"):
@@ -216,6 +230,38 @@ def test_batched_free_run_matches_the_reference() -> None:
     fast = free_run_series(model.narx, test.pw_us, test.angle_deg)
     ref = model.narx.free_run(test.pw_us, test.angle_deg[:3])
     np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-9)
+
+
+def test_time_input_free_run_batched_equals_reference_and_round_trips() -> None:
+    cfg = dataclasses.replace(SMALL_FREE, time_input=True)
+    model = train([synthetic_run(3, 6.0)], cfg)
+    assert model.narx.time_input and model.narx.n_inputs == 5
+    test = synthetic_run(4, 5.0)
+    fast = free_run_series(model.narx, test.pw_us, test.angle_deg, 7.0)
+    ref = model.narx.free_run(test.pw_us, test.angle_deg[:2], t0_s=7.0)
+    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-9)
+    assert not np.allclose(ref, model.narx.free_run(test.pw_us, test.angle_deg[:2]))
+    back = TrainedModel.from_bytes(model.to_bytes())
+    assert back.narx.time_input and back.config.time_input
+    np.testing.assert_array_equal(back.narx.free_run(test.pw_us, test.angle_deg[:2]),
+                                  model.narx.free_run(test.pw_us, test.angle_deg[:2]))
+
+
+def test_models_of_the_first_format_still_load() -> None:
+    """A payload written before time_input existed (no such keys) loads as a plain model."""
+    import hashlib
+
+    from nmes.identification.model import MAGIC
+
+    model = train([synthetic_run(5, 3.0)], SMALL)
+    doc = json.loads(model.to_bytes().split(b"\n", 2)[2])
+    del doc["narx"]["time_input"], doc["config"]["time_input"]
+    payload = json.dumps(doc, sort_keys=True).encode()
+    old = MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload
+    back = TrainedModel.from_bytes(old)
+    assert not back.narx.time_input and not back.config.time_input
+    ds = build_dataset([synthetic_run(5, 3.0)], SMALL)
+    np.testing.assert_array_equal(back.narx.predict(ds.X), model.narx.predict(ds.X))
 
 
 def test_report_persistence_and_units() -> None:

@@ -31,30 +31,33 @@ PW0_US, PW_UPPER_US = 120.0, 300.0
 
 
 def first_order_model(hidden: int = 12, seed: int = 0, *, pw_lags: int = 1, angle_lags: int = 1,
-                      residual: bool = False) -> NarxMlp:
+                      residual: bool = False, time_input: bool = False) -> NarxMlp:
     """A NarxMlp fitted by least squares (random tanh features) to a first-order knee.
 
     theta(k) = 0.92 theta(k-1) + 0.08 * 70 / (1 + exp(-(PW(k-1) - 180) / 30)): a stable pole
     and a sigmoid recruitment (0.02 s steps), with a steady-state of 35 deg at 180 us. Extra lags
-    get random small weights in the features so that the regressor order matters.
+    get random small weights in the features so that the regressor order matters. With
+    ``time_input`` the recruitment threshold creeps up by 1 us/s (fatigue), t in [0, 60] s.
     """
     rng = np.random.default_rng(seed)
     n = 6000
     pw = rng.uniform(0, 400, (n, pw_lags))
     th = rng.uniform(-20, 80, (n, angle_lags))
-    target = 0.92 * th[:, 0] + 0.08 * 70 / (1 + np.exp(-(pw[:, 0] - 180) / 30))
-    X = np.hstack((pw, th))
+    t = rng.uniform(0, 60, (n, int(time_input)))
+    threshold = 180 + (t[:, 0] if time_input else 0.0)
+    target = 0.92 * th[:, 0] + 0.08 * 70 / (1 + np.exp(-(pw[:, 0] - threshold) / 30))
+    X = np.hstack((pw, th, t))
     x_mean, x_std = X.mean(axis=0), X.std(axis=0)
-    w1 = rng.normal(size=(hidden, pw_lags + angle_lags))
+    w1 = rng.normal(size=(hidden, X.shape[1]))
     w1[:, 1:pw_lags] *= 0.1
-    w1[:, pw_lags + 1:] *= 0.1
+    w1[:, pw_lags + 1:pw_lags + angle_lags] *= 0.1
     b1 = rng.normal(size=hidden)
     y = target - th[:, 0] if residual else target
     y_mean, y_std = float(y.mean()), float(y.std())
     feats = np.hstack((np.tanh(((X - x_mean) / x_std) @ w1.T + b1), np.ones((n, 1))))
     sol = np.linalg.lstsq(feats, (y - y_mean) / y_std, rcond=None)[0]
     return NarxMlp(pw_lags, angle_lags, 0.02, w1, b1, sol[:-1], float(sol[-1]), x_mean, x_std,
-                   y_mean, y_std, residual)
+                   y_mean, y_std, residual, time_input)
 
 
 def scalar_loop(model: NarxMlp, gains: np.ndarray, ref_deg: np.ndarray, *, pw0_us: float,
@@ -67,7 +70,8 @@ def scalar_loop(model: NarxMlp, gains: np.ndarray, ref_deg: np.ndarray, *, pw0_u
     angles, pws = [], []
     for k, r in enumerate(ref_deg):
         if k % ratio == 0 and k > 0:
-            theta = float(model.predict(np.array(pw_hist + ang_hist))[0])
+            clock = [k // ratio * model.ts_s] if model.time_input else []
+            theta = float(model.predict(np.array(pw_hist + ang_hist + clock))[0])
         angles.append(theta)
         pw = ctrl.step(math.radians(r), math.radians(theta))
         pws.append(pw)
@@ -83,10 +87,13 @@ def model() -> NarxMlp:
 
 
 @pytest.mark.parametrize("reference", ["sine", "step"])
-@pytest.mark.parametrize("lags,residual", [((1, 1), False), ((2, 3), False), ((3, 2), True)])
+@pytest.mark.parametrize("lags,residual,time_input", [
+    ((1, 1), False, False), ((2, 3), False, False), ((3, 2), True, False),
+    ((2, 3), False, True), ((3, 2), True, True)])
 def test_reference_path_equals_scalar_controller(reference: str, lags: tuple[int, int],
-                                                 residual: bool) -> None:
-    model = first_order_model(pw_lags=lags[0], angle_lags=lags[1], residual=residual)
+                                                 residual: bool, time_input: bool) -> None:
+    model = first_order_model(pw_lags=lags[0], angle_lags=lags[1], residual=residual,
+                              time_input=time_input)
     gains = EMPIRICAL_GAINS[[0, 4]]
     res = simulate_closed_loop(model, gains, reference, pw0_us=PW0_US, pw_upper_us=PW_UPPER_US,
                                duration_s=8.0)
@@ -246,3 +253,20 @@ def test_bad_inputs_are_rejected(model: NarxMlp) -> None:
                              pw_upper_us=200)
     with pytest.raises(ValueError, match="transient window"):
         closed_loop_cost([1.0, 2.0], [0.0, 0.0], [[0.0, 0.0]], 0.0)
+
+
+@pytest.mark.parametrize("reference", ["sine", "step"])
+def test_time_input_fast_path_within_tolerance_and_time_matters(reference: str) -> None:
+    model = first_order_model(pw_lags=2, angle_lags=2, time_input=True)
+    ref = simulate_closed_loop(model, EMPIRICAL_GAINS, reference, pw0_us=PW0_US,
+                               pw_upper_us=PW_UPPER_US, duration_s=30.0)
+    fast = simulate_closed_loop(model, EMPIRICAL_GAINS, reference, pw0_us=PW0_US,
+                                pw_upper_us=PW_UPPER_US, duration_s=30.0, fast=True)
+    c_ref = result_cost(ref, transient_s_of(reference)).cost
+    c_fast = result_cost(fast, transient_s_of(reference)).cost
+    assert np.all(np.abs(c_fast - c_ref) <= FAST_COST_RTOL * c_ref)
+    # fatigue: the same angle takes more PW late in the run; the controller has to push
+    step = simulate_closed_loop(model, EMPIRICAL_GAINS[:1], "step", pw0_us=PW0_US,
+                                pw_upper_us=PW_UPPER_US, duration_s=40.0, fast=True)
+    pw = step.pw_us[0]
+    assert pw[-1000:].mean() > pw[2000:3000].mean() + 10.0
