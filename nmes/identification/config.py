@@ -36,6 +36,12 @@ class IdentificationConfig:
     patience : passes without improvement of the validation free-run error before stopping.
     time_input : append the run time of the predicted sample (s) to the regressors (a proxy
         for fatigue, which makes the PW-angle relation drift within a run).
+    monotone_pw : constrain the network so that its output never falls as a PW regressor
+        rises (more stimulation, more extension), inside and outside the training range.
+    rest_anchor_s : length (s) of synthetic rest segments added to the training data (not to
+        validation): PW 0 us and PW half the lowest PW of the data, each with the leg at rest
+        (0 deg). No stimulation, or stimulation below the threshold, leaves the leg at rest.
+        0 adds none.
     """
 
     name: str
@@ -57,6 +63,8 @@ class IdentificationConfig:
     val_fraction: float = 0.15
     patience: int = 15
     time_input: bool = False
+    monotone_pw: bool = False
+    rest_anchor_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.objective not in OBJECTIVES:
@@ -70,8 +78,9 @@ class IdentificationConfig:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
         if self.ts_s <= 0 or self.learning_rate <= 0:
             raise ValueError("ts_s and learning_rate must be positive")
-        if self.weight_decay < 0 or self.noise_std_deg < 0:
-            raise ValueError("weight_decay and noise_std_deg must not be negative")
+        if self.weight_decay < 0 or self.noise_std_deg < 0 or self.rest_anchor_s < 0:
+            raise ValueError("weight_decay, noise_std_deg and rest_anchor_s must not be "
+                             "negative")
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
 

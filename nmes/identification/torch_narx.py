@@ -48,10 +48,11 @@ class NarxNet(torch.nn.Module):
     """One hidden tanh layer and a linear output, with the standardisation as buffers."""
 
     def __init__(self, pw_lags: int, angle_lags: int, hidden_units: int, residual: bool,
-                 norm: Standardisation, time_input: bool = False) -> None:
+                 norm: Standardisation, time_input: bool = False,
+                 monotone_pw: bool = False) -> None:
         super().__init__()
         self.pw_lags, self.angle_lags, self.residual = pw_lags, angle_lags, residual
-        self.time_input = time_input
+        self.time_input, self.monotone_pw = time_input, monotone_pw
         n_in = pw_lags + angle_lags + int(time_input)
         self.hidden = torch.nn.Linear(n_in, hidden_units, dtype=DTYPE)
         self.out = torch.nn.Linear(hidden_units, 1, dtype=DTYPE)
@@ -63,7 +64,22 @@ class NarxNet(torch.nn.Module):
 
     def forward_z(self, z: torch.Tensor) -> torch.Tensor:
         """Standardised regressors (N, n_inputs) -> standardised output (N,)."""
-        return self.out(torch.tanh(self.hidden(z))).squeeze(-1)
+        pre = torch.nn.functional.linear(z, self.input_weight(), self.hidden.bias)
+        return self.out(torch.tanh(pre)).squeeze(-1)
+
+    def input_weight(self) -> torch.Tensor:
+        """First-layer weights; with ``monotone_pw`` the output cannot fall as PW rises.
+
+        Every PW weight of unit h takes the sign of its output weight (w2_h w1_hi >= 0), so the
+        derivative of the output with respect to each PW regressor is >= 0 everywhere, also
+        outside the PW range of the training data.
+        """
+        w = self.hidden.weight
+        if not self.monotone_pw:
+            return w
+        m = self.pw_lags
+        sign = torch.sign(self.out.weight[0].detach())[:, None]
+        return torch.cat((w[:, :m].abs() * sign, w[:, m:]), dim=1)
 
     def standardise(self, x: torch.Tensor) -> torch.Tensor:
         """Regressors in us and deg -> standardised regressors."""
@@ -93,7 +109,7 @@ class NarxNet(torch.nn.Module):
         m, n = self.pw_lags, self.angle_lags
         s = max(m, n)
         T = pw_us.shape[1]
-        w1 = self.hidden.weight
+        w1 = self.input_weight()
         # The PW (and time) part of the first layer does not depend on the simulated state:
         # one matmul.
         pw_lagged = torch.stack([pw_us[:, s - 1 - i:T - 1 - i] for i in range(m)], dim=-1)
@@ -130,7 +146,7 @@ class NarxNet(torch.nn.Module):
         bias = float(self.out.bias.detach()[0])
         return NarxMlp(
             pw_lags=self.pw_lags, angle_lags=self.angle_lags, ts_s=ts_s,
-            w1=arr(self.hidden.weight), b1=arr(self.hidden.bias),
+            w1=arr(self.input_weight()), b1=arr(self.hidden.bias),
             w2=arr(self.out.weight[0]), b2=bias,
             x_mean=arr(self.x_mean), x_std=arr(self.x_std),
             y_mean=float(self.y_mean), y_std=float(self.y_std), residual=self.residual,

@@ -51,13 +51,27 @@ def fit(series: Sequence[Series], config: IdentificationConfig, seed: int,
         train_part, val_part = [s for s in series if len(s) >= min_len], []
     data = dataset_from_series(train_part, m, n, config.time_input, config.ts_s)
     norm = Standardisation.fit(data, config.residual)
-    net = NarxNet(m, n, config.hidden_units, config.residual, norm, config.time_input)
+    net = NarxNet(m, n, config.hidden_units, config.residual, norm, config.time_input,
+                  config.monotone_pw)
+    # anchors after the standardisation: they add knowledge, not a shift of the data's scale
+    train_part = [*train_part, *rest_anchors(train_part, config)]
     if config.objective == "one_step":
         _fit_one_step(net, train_part, val_part, config, config.max_epochs, gen, progress, 0)
     else:
         _fit_one_step(net, train_part, [], config, WARM_START_EPOCHS, gen, progress, 0)
         _fit_free_run(net, train_part, val_part, config, gen, progress, WARM_START_EPOCHS)
     return net
+
+
+def rest_anchors(part: Sequence[Series], config: IdentificationConfig) -> list[Series]:
+    """Synthetic rest segments (see ``IdentificationConfig.rest_anchor_s``), or none."""
+    n = round(config.rest_anchor_s / config.ts_s)
+    if n <= config.max_lag or not part:
+        return []
+    low = 0.5 * min(float(np.min(s.pw_us)) for s in part)
+    clock = config.ts_s * np.arange(n, dtype=np.float64)
+    return [Series(f"rest-anchor-{pw:.0f}us", np.full(n, pw), np.zeros(n), clock)
+            for pw in (0.0, low)]
 
 
 def _one_step_tensors(net: NarxNet, part: Sequence[Series],

@@ -195,6 +195,37 @@ def test_one_step_model_fits_a_synthetic_plant() -> None:
     assert model.recording_ids == ["run0", "run1"]
 
 
+def narrow_run(seed: int, duration_s: float = 12.0) -> Recording:
+    """synthetic_run with PW levels squeezed into [200, 250] us (an identification run)."""
+    r = synthetic_run(seed, duration_s)
+    pw = 200 + (r.pw_us - 100) / 4
+    a = np.exp(-0.02 / 0.3)
+    theta = np.zeros(pw.size)
+    for i in range(1, pw.size):
+        theta[i] = a * theta[i - 1] + (1 - a) * 45 * (1 - np.exp(-max(pw[i - 1] - 100, 0) / 120))
+    return rec(r.t_s, pw, theta, r.name)
+
+
+def test_monotone_pw_model_never_falls_as_pw_rises() -> None:
+    cfg = dataclasses.replace(SMALL_FREE, monotone_pw=True, hidden_units=16)
+    narx = train([narrow_run(1)], cfg).narx
+    grid = np.linspace(0, 400, 81)
+    for theta in (-10.0, 0.0, 20.0, 40.0, 80.0):
+        for lag in range(narx.pw_lags):
+            x = np.tile([250.0, 250.0, theta, theta], (grid.size, 1))
+            x[:, lag] = grid
+            assert np.all(np.diff(narx.predict(x)) >= -1e-12)
+
+
+def test_rest_anchors_teach_the_leg_at_rest_without_stimulation() -> None:
+    cfg = dataclasses.replace(SMALL_FREE, rest_anchor_s=2.0, max_epochs=6, hidden_units=16)
+    narx = train([narrow_run(1), narrow_run(2)], cfg).narx
+    at_rest = narx.free_run(np.zeros(250), [0.0, 0.0])
+    assert np.max(np.abs(at_rest)) < 2.0
+    with pytest.raises(ValueError, match="rest_anchor_s"):
+        dataclasses.replace(cfg, rest_anchor_s=-1.0)
+
+
 # --- serialisation --------------------------------------------------------------------------
 
 def test_round_trip_gives_identical_predictions() -> None:
