@@ -57,7 +57,8 @@ def run_study(subjects: Sequence[SubjectSpec], *, workers: int | None = None,
 
     Subjects are submitted longest first so that the pool's cores finish together; the results
     come back in the order of ``subjects``. ``progress(spec, sessions)`` is called as each
-    subject completes.
+    subject completes. Workers are spawned, so a script calling this with ``workers > 1``
+    needs the usual ``if __name__ == "__main__":`` guard.
     """
     if not subjects:
         raise ValueError("the study needs at least one subject")
