@@ -106,6 +106,7 @@ def run_serve(args: argparse.Namespace) -> int:
     """``nmes serve``: migrate, then uvicorn with the app factory."""
     import uvicorn
 
+    from backend.logs import log_config
     from backend.settings import Settings
 
     try:
@@ -116,5 +117,6 @@ def run_serve(args: argparse.Namespace) -> int:
     if not args.no_migrate:
         migrate(settings.database_url)
     uvicorn.run("backend.app:create_app", factory=True, host=args.host, port=args.port,
-                workers=args.workers, log_level=args.log_level, proxy_headers=False)
+                workers=args.workers, log_level=args.log_level, proxy_headers=False,
+                log_config=log_config())
     return 0
