@@ -18,6 +18,7 @@ TARGETS: dict[str, str] = {
     "core": "nmes_cli.bench_core:run",
     "tuning": "nmes_cli.bench_tuning:run",
     "bridge": "nmes_cli.bench_bridge:run",
+    "workers": "nmes_cli.bench_workers:run",
     "api": "nmes_cli.bench_api:run",
     "identification": "nmes_cli.identify_cmd:bench",
 }

@@ -31,6 +31,13 @@ def configure(new: WorkerSettings) -> Celery:
     global _settings
     _settings = new
     app.conf.update(celery_config(new))
+    # connections made with the previous settings must not be reused
+    if app._pool is not None:
+        app._pool.force_close_all()
+    app._pool = None
+    amqp = app.__dict__.get("amqp")
+    if amqp is not None:
+        amqp._producer_pool = None
     return app
 
 

@@ -33,7 +33,7 @@ import json
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol, TypeVar
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
 import numpy as np
 from sqlalchemy import select, update
@@ -55,10 +55,10 @@ from backend.models import (
 )
 from backend.services import modeling
 from backend.services import recording_store as store
-from backend.services import runs as run_service
-from nmes.identification import IdentificationConfig, TrainedModel, chronological_split, train
-from nmes.identification.dataset import resample
 from nmes.recordings import Recording
+
+if TYPE_CHECKING:  # torch is imported by the functions that train, not by the API
+    from nmes.identification import IdentificationConfig, TrainedModel
 
 T = TypeVar("T")
 ProgressFn = Callable[[int, float], None]
@@ -159,6 +159,8 @@ def run_job(runner: JobRunner, spec: JobSpec) -> dict[str, Any]:
 
 
 def _train_step(runner: JobRunner, spec: JobSpec) -> int:
+    from nmes.identification import IdentificationConfig
+
     p = spec.params
     done = runner.read(lambda db: _model_of_job(db, spec.id))
     if done is not None:
@@ -253,7 +255,14 @@ class TrainingData:
 def training_run_ids(db: Session, *, patient_id: int) -> list[int]:
     """Ids of the patient's training runs now (SPEC s. 2 and 4): the identification run and
     every tuned-gain run of all past sessions, imported ones included; never empirical ones."""
-    return [r.id for r in run_service.training_runs(db, patient_id=patient_id)]
+    return [r.id for r in _training_runs(db, patient_id)]
+
+
+def _training_runs(db: Session, patient_id: int) -> list[Run]:
+    # imported here: runs and sessions import this module for their hooks
+    from backend.services.runs import training_runs
+
+    return training_runs(db, patient_id=patient_id)
 
 
 def load_training_data(db: Session, *, patient_id: int, run_ids: Sequence[int]) -> TrainingData:
@@ -264,7 +273,7 @@ def load_training_data(db: Session, *, patient_id: int, run_ids: Sequence[int]) 
     InvalidError
         If a run is missing, belongs to another patient or is not training data.
     """
-    allowed = {r.id: r for r in run_service.training_runs(db, patient_id=patient_id)}
+    allowed = {r.id: r for r in _training_runs(db, patient_id)}
     wanted = sorted(set(int(i) for i in run_ids))
     if not wanted:
         raise InvalidError(f"patient {patient_id} has no training data: store an "
@@ -293,6 +302,8 @@ def training_fingerprint(db: Session, *, run_ids: Sequence[int]) -> str:
 
 def _at_model_ts(rec: Recording, ts_s: float) -> Recording:
     """A recording resampled to the model's Ts, so a time split counts model samples."""
+    from nmes.identification.dataset import resample
+
     s = resample(rec, ts_s)
     t = float(rec.t_s[0]) + ts_s * np.arange(len(s), dtype=np.float64)
     return Recording(t_s=t, ref_deg=np.interp(t, rec.t_s, rec.ref_deg), angle_deg=s.angle_deg,
@@ -307,6 +318,8 @@ def fit_model(data: TrainingData, *, config: IdentificationConfig, seed: int,
     (``config.val_fraction``, 0.15 by default) the training loop keeps that same newest part for
     early stopping only, so no gradient step sees it.
     """
+    from nmes.identification import chronological_split, train
+
     series = [_at_model_ts(r, config.ts_s) for r in data.recordings]
     holdout = chronological_split(series, HOLDOUT_FRACTION)[1]
     return train(series, config, seed=seed, recording_ids=[str(i) for i in data.run_ids],
@@ -372,6 +385,7 @@ def tune_model(weights: bytes, *, reference: str, condition: str, pw0_us: float,
 
     ``preset`` is a preset name of :data:`nmes.tuning.PRESETS` or :class:`IgaSettings`.
     """
+    from nmes.identification import TrainedModel
     from nmes.tuning import tune_iga
 
     model = TrainedModel.from_bytes(weights)
@@ -552,15 +566,16 @@ def _insert_job(db: Session, *, kind: str, patient_id: int, session_id: int | No
     task_id = new_task_id()
     now = utcnow()
     ins = (pg_insert if db.get_bind().dialect.name == "postgresql" else sqlite_insert)(Job)
-    res = db.execute(ins.values(
+    inserted = db.execute(ins.values(
         kind=kind, state="queued", progress={"phase": "queued"}, params=params,
         requested_by_id=requested_by_id, patient_id=patient_id, session_id=session_id,
         celery_task_id=task_id, cancel_requested=False, dedup_key=key, attempts=0,
-        created_at=now, updated_at=now).on_conflict_do_nothing(index_elements=["dedup_key"]))
+        created_at=now, updated_at=now).on_conflict_do_nothing(index_elements=["dedup_key"])
+        .returning(Job.id)).scalar()
     job = db.scalar(select(Job).where(Job.dedup_key == key)
                     .execution_options(populate_existing=True))
     assert job is not None
-    if res.rowcount == 1:  # type: ignore[attr-defined]
+    if inserted is not None:  # else the same work was queued before: nothing to send
         send_after_commit(db, job_id=job.id, task_id=task_id)
     return job
 
@@ -578,7 +593,7 @@ def _default_seed(*parts: object) -> int:
 
 
 def _config_dict(config: str | IdentificationConfig | dict[str, Any] | None) -> dict[str, Any]:
-    from nmes.identification import resolve_config
+    from nmes.identification import IdentificationConfig, resolve_config
 
     if config is None:
         from workers.app import settings

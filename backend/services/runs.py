@@ -19,6 +19,7 @@ from sqlalchemy.orm import Session
 
 from backend.errors import ConflictError, InvalidError, NotFoundError
 from backend.models import Run, RunChunk, TherapySession, TuningResult, utcnow
+from backend.services import preparation
 from backend.services import recording_store as store
 from backend.services.sessions import ACTIVE_RUN_STATES, require_state
 from nmes.control import STIMULATOR_PW_LIMIT_US, RiseGains
@@ -368,6 +369,7 @@ def maybe_finalize(db: Session, *, run: Run) -> bool:
     run.metrics = {**(run.metrics or {}), **compute_metrics(db, run=run)}
     run.status, run.finished_at = report["status"], utcnow()
     db.flush()
+    preparation.on_run_finalized(db, run=run)
     return True
 
 

@@ -15,6 +15,7 @@ from sqlalchemy.orm import Session
 
 from backend.errors import ConflictError, InvalidError, NotFoundError
 from backend.models import Device, Patient, Run, TherapySession, TuningResult, utcnow
+from backend.services import preparation
 from nmes.control import STIMULATOR_PW_LIMIT_US
 
 STATES = ("setup", "motor_point", "rho_tests", "identification", "tuning", "controlled",
@@ -166,6 +167,7 @@ def set_rho(
     first = needs_identification(db, patient_id=session.patient_id)
     session.state = "identification" if first else "tuning"
     db.flush()
+    preparation.attach_prepared_tuning(db, session=session)
     advice = None
     if rho_max_us >= RHO_ADVICE_FRACTION * STIMULATOR_PW_LIMIT_US:
         advice = (f"rho_max = {rho_max_us:g} us is close to the stimulator limit "
@@ -213,4 +215,5 @@ def close(db: Session, *, session: TherapySession, abandon: bool = False) -> The
     session.state = "closed"
     session.closed_at = utcnow()
     db.flush()
+    preparation.on_session_closed(db, session=session)
     return session

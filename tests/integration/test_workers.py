@@ -1,0 +1,231 @@
+"""Real worker processes on both stacks: the later-session and first-session paths, a worker
+killed during training, a cancelled tuning, duplicated tasks."""
+
+from __future__ import annotations
+
+import pytest
+from sqlalchemy import select
+
+from backend.models import Job, ModelVersion, Patient, TherapySession, TuningResult
+from backend.services import modeling, preparation, sessions
+from nmes.plant import VirtualKnee
+from tests.integration import seeding
+from tests.integration.conftest import Stack, count
+from workers.dispatch import send_job
+
+pytestmark = pytest.mark.slow
+
+
+def _cancel_other_jobs(stack: Stack, patient_id: int, keep: int) -> list[int]:
+    """Cancel the queued jobs the seeding queued (earlier sessions): only ``keep`` runs."""
+    with stack.factory() as db:
+        jobs = db.scalars(select(Job).where(Job.patient_id == patient_id, Job.id != keep,
+                                            Job.state == "queued")).all()
+        for job in jobs:
+            modeling.cancel_job(db, job=job)
+        db.commit()
+        return [j.id for j in jobs]
+
+
+def test_next_session_is_prepared_from_exactly_the_right_recordings(stack: Stack) -> None:
+    with stack.factory() as db:
+        clinic = seeding.seed_clinic(db)
+        history = seeding.patient_with_history(db, clinic, "H1", n_sessions=3)
+        last = db.get(TherapySession, history.session_ids[-1])
+        assert last is not None and last.state == "closed"
+        # closing the session queued this job already; queueing it again returns the same one
+        job = preparation.enqueue_next_session(db, session=last)
+        db.commit()
+        job_id = job.id
+    others = _cancel_other_jobs(stack, history.patient_id, job_id)
+    stack.start_worker()
+    seen: list[tuple[str, str]] = []
+    done = stack.wait(job_id, seen=seen)
+    assert done.state == "succeeded", (done.error, stack.logs())
+    assert done.attempts == 1
+    with stack.factory() as db:
+        models = db.scalars(select(ModelVersion).where(
+            ModelVersion.patient_id == history.patient_id)).all()
+        assert [m.job_id for m in models] == [job_id]
+        lineage = modeling.model_lineage(db, model_id=models[0].id)
+        # the identification run, every tuned run of the 3 sessions and the imported tuned one;
+        # none of the empirical runs
+        assert lineage == history.training_runs
+        assert not set(lineage) & set(history.empirical)
+        assert len(history.tuned) == 6 and len(history.imported_tuned) == 1
+        tunings = db.scalars(select(TuningResult).where(TuningResult.job_id == job_id)).all()
+        assert sorted(t.reference for t in tunings) == ["sine", "step"]
+        for t in tunings:
+            assert t.model_version_id == models[0].id and t.session_id is None
+            assert t.settings["prepared_after_session_id"] == history.session_ids[-1]
+            assert t.settings["preset"] == "later-session" and len(t.candidates) == 30
+            costs = [c["cost"] for c in t.candidates]
+            assert costs == sorted(costs)
+        # the next session gets them when it reaches tuning
+        patient = db.get(Patient, history.patient_id)
+        assert patient is not None
+        knee = VirtualKnee.from_preset("healthy", 3)
+        nxt = seeding._session_start(db, clinic, patient, knee)
+        assert nxt.state == "tuning"
+        preparation.attach_prepared_tuning(db, session=nxt)
+        attached = modeling.list_tuning_results(db, session_id=nxt.id)
+        assert sorted(t.id for t in attached) == sorted(t.id for t in tunings)
+        # the cancelled jobs never produced anything
+        assert count(stack.factory, select(TuningResult.id).where(
+            TuningResult.job_id.in_(others))) == 0
+    assert ("running", "training") in seen and seen[-1] == ("succeeded", "done")
+    assert done.progress["history"]["training"] and done.progress["history"]["step"]
+
+
+def test_first_session_path_starts_when_the_identification_run_is_stored(stack: Stack) -> None:
+    with stack.factory() as db:
+        clinic = seeding.seed_clinic(db)
+        patient = seeding.new_patient(db, clinic, "P1")
+        knee = VirtualKnee.from_preset("healthy", 5)
+        history = seeding.History(patient_id=patient.id)
+        session = seeding._session_start(db, clinic, patient, knee)
+        assert session.state == "identification"
+        run = seeding.identification(db, clinic, session, knee, history)
+        db.commit()
+        jobs = db.scalars(select(Job).where(Job.patient_id == patient.id)).all()
+        assert [(j.kind, j.session_id, j.params["target"]) for j in jobs] == [
+            ("prepare_next_session", session.id, "current")], "no job queued by itself"
+        assert jobs[0].params["run_ids"] == [run.id]
+        job_id, session_id = jobs[0].id, session.id
+        sessions.complete_identification(db, session=session)
+        db.commit()
+    stack.start_worker()
+    done = stack.wait(job_id)
+    assert done.state == "succeeded", (done.error, stack.logs())
+    with stack.factory() as db:
+        tunings = modeling.list_tuning_results(db, session_id=session_id)
+        assert sorted(t.reference for t in tunings) == ["sine", "step"]
+        assert all(t.settings["preset"] == "first-session" for t in tunings)
+        assert all(len(t.candidates) == 6 for t in tunings)  # Ng = 6 (SPEC 5)
+        mv = modeling.get_model_version(db, model_id=done.result["model_version_id"])
+        assert modeling.model_lineage(db, model_id=mv.id) == [run.id]
+        # the clinician can pick from them at the tuning step
+        chosen = modeling.choose_gains(db, tuning=tunings[0], user_id=clinic.clinician_id,
+                                       candidate_index=0)
+        assert chosen.chosen_gains == tunings[0].candidates[0]["gains"]
+
+
+def _patient_with_one_session(stack: Stack) -> tuple[int, int]:
+    with stack.factory() as db:
+        clinic = seeding.seed_clinic(db)
+        patient = seeding.new_patient(db, clinic, "K1")
+        knee = VirtualKnee.from_preset("healthy", 7)
+        history = seeding.History(patient_id=patient.id)
+        seeding.past_session(db, clinic, patient, knee, history, close=False)
+        _cancel_all(db, patient.id)
+        db.commit()
+        return patient.id, history.session_ids[0]
+
+
+def _cancel_all(db: object, patient_id: int) -> None:
+    from sqlalchemy.orm import Session
+
+    assert isinstance(db, Session)
+    for job in db.scalars(select(Job).where(Job.patient_id == patient_id,
+                                            Job.state == "queued")):
+        modeling.cancel_job(db, job=job)
+
+
+def test_worker_killed_during_training_the_job_completes_once(stack: Stack) -> None:
+    patient_id, _ = _patient_with_one_session(stack)
+    slow = {**seeding_config(), "max_epochs": 40}
+    with stack.factory() as db:
+        patient = db.get(Patient, patient_id)
+        assert patient is not None
+        job = preparation.enqueue(db, kind="train_model", patient=patient, requested_by_id=None,
+                                  params={"config": slow})
+        db.commit()
+        job_id = job.id
+    first = stack.start_worker("a")
+    seen: list[tuple[str, str]] = []
+    stack.wait(job_id, seen=seen, until=lambda j: (j.progress.get("epoch") or 0) >= 2)
+    stack.kill(first)
+    assert stack.job(job_id).state == "running"  # the row still says so: nobody updated it
+    stack.start_worker("b")
+    done = stack.wait(job_id, seen=seen)
+    assert done.state == "succeeded", (done.error, stack.logs())
+    assert done.attempts == 2
+    assert count(stack.factory, select(ModelVersion.id).where(
+        ModelVersion.patient_id == patient_id)) == 1
+    states = [s for s, _ in seen]
+    assert states[0] == "queued" and states[-1] == "succeeded"
+    # running under worker a, put back by the sweep once its heartbeat stopped, then b (the
+    # queued state between the two may be shorter than a poll)
+    assert any(phase == "queued again" for _, phase in seen)
+    assert states.index("running") < states.index("succeeded")
+    assert done.progress["attempt"] == 2
+
+
+def seeding_config() -> dict[str, object]:
+    """The fast identification configuration of the tests."""
+    from tests.integration.conftest import FAST_CONFIG
+
+    return dict(FAST_CONFIG)
+
+
+def test_cancelled_tuning_stops_and_stores_nothing(stack: Stack) -> None:
+    patient_id, session_id = _patient_with_one_session(stack)
+    with stack.factory() as db:
+        mv = preparation.train_patient_model(db, patient_id=patient_id,
+                                             config=_fast_config())
+        patient = db.get(Patient, patient_id)
+        assert patient is not None
+        # far more generations than the test will wait for
+        job = preparation.enqueue(db, kind="tune_gains", patient=patient, requested_by_id=None,
+                                  session_id=session_id, params={
+                                      "references": ["sine"], "model_version_id": mv.id,
+                                      "iga": {"population": 10, "mutation_rate": 0.3,
+                                              "generations": 5000}})
+        db.commit()
+        job_id = job.id
+    stack.start_worker()
+    stack.wait(job_id, until=lambda j: (j.progress.get("generation") or 0) >= 3)
+    with stack.factory() as db:
+        modeling.cancel_job(db, job=modeling.get_job(db, job_id=job_id))
+        db.commit()
+    done = stack.wait(job_id, timeout_s=30)
+    assert done.state == "cancelled", (done.error, stack.logs())
+    assert done.progress["generation"] < done.progress["generations"] / 10
+    assert count(stack.factory, select(TuningResult.id).where(
+        TuningResult.job_id == job_id)) == 0
+    # the worker is free again: a new job runs
+    with stack.factory() as db:
+        patient = db.get(Patient, patient_id)
+        assert patient is not None
+        nxt = preparation.enqueue(db, kind="tune_gains", patient=patient, requested_by_id=None,
+                                  session_id=session_id,
+                                  params={"references": ["step"], "model_version_id": mv.id})
+        db.commit()
+        nxt_id = nxt.id
+    assert stack.wait(nxt_id).state == "succeeded"
+
+
+def _fast_config() -> object:
+    from nmes.identification import IdentificationConfig
+
+    return IdentificationConfig.from_dict(seeding_config())
+
+
+def test_duplicated_tasks_produce_one_model_version(embedded: Stack) -> None:
+    patient_id, _ = _patient_with_one_session(embedded)
+    with embedded.factory() as db:
+        patient = db.get(Patient, patient_id)
+        assert patient is not None
+        job = preparation.enqueue(db, kind="train_model", patient=patient,
+                                  requested_by_id=None)
+        db.commit()
+        job_id = job.id
+    for _ in range(3):  # a broker redelivery, a sweep, a user's double click ...
+        assert send_job(job_id)
+    embedded.start_worker("a")
+    embedded.start_worker("b")
+    done = embedded.wait(job_id)
+    assert done.state == "succeeded", (done.error, embedded.logs())
+    assert done.attempts == 1
+    assert count(embedded.factory, select(ModelVersion.id).where(
+        ModelVersion.patient_id == patient_id)) == 1
