@@ -110,11 +110,15 @@ Eight outer L-BFGS steps of 20 iterations: on the study's recordings the one-ste
 improving (to 3 digits) after about five."""
 
 DEFAULT = IdentificationConfig(
-    name="default", pw_lags=2, angle_lags=2, hidden_units=32, residual=False,
+    name="default", pw_lags=6, angle_lags=3, hidden_units=32, residual=False,
     objective="free_run", max_epochs=40, weight_decay=1e-4, windows_per_epoch=256,
     batch_windows=128,
 )
-"""Chosen by measurement for free-run use; see docs/identification.md."""
+"""Chosen by measurement for free-run and closed-loop use; see docs/identification.md.
+
+Six PW lags (120 ms) cover the electromechanical delay (50-100 ms) and part of the activation
+lag; with two (the previous default) the model cannot see a delay of more than 40 ms. Over five
+seeds this was better on the study's recordings and in closed loop on the virtual knee."""
 
 CONFIGS: dict[str, IdentificationConfig] = {c.name: c for c in (PAPER, DEFAULT)}
 

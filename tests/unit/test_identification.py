@@ -27,7 +27,7 @@ SMALL = dataclasses.replace(CONFIGS["paper"], name="small", hidden_units=8, max_
                             lbfgs_iter=10)
 SMALL_FREE = dataclasses.replace(CONFIGS["default"], name="small-free", hidden_units=8,
                                  max_epochs=3, window_samples=20, windows_per_epoch=64,
-                                 batch_windows=32)
+                                 batch_windows=32, pw_lags=2, angle_lags=2)
 
 
 def rec(t_s: np.ndarray, pw_us: np.ndarray, angle_deg: np.ndarray, name: str = "") -> Recording:
@@ -394,8 +394,10 @@ def test_default_beats_paper_in_free_run_every_rotation(
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="the study's closed-loop recordings do not support this "
-                   "bar for any model tried (docs/identification.md, 'Evidence')")
+@pytest.mark.xfail(strict=True, reason="not met by any model tried: the default (m = 6, n = 3) "
+                   "halves the paper's mean free-run RMSE over 5 seeds (12.7 vs 22.7 deg) but "
+                   "meets the bar on 0 of 8 rotations at seed 0 (docs/identification.md, "
+                   "'Evidence' and 'Closed-loop use')")
 def test_free_run_bar_of_the_brief(all_rotations: list[dict[str, object]]) -> None:
     """Default free-run RMSE <= half the paper's and below the test run's angle std."""
     failing = [r["test"] for r in all_rotations
