@@ -42,6 +42,8 @@ class IdentificationConfig:
         validation): PW 0 us and PW half the lowest PW of the data, each with the leg at rest
         (0 deg). No stimulation, or stimulation below the threshold, leaves the leg at rest.
         0 adds none.
+    restarts : networks trained from successive initial weights of the seeded stream; the one
+        with the lowest validation loss is kept (needs ``val_fraction`` > 0 to choose).
     """
 
     name: str
@@ -65,6 +67,7 @@ class IdentificationConfig:
     time_input: bool = False
     monotone_pw: bool = False
     rest_anchor_s: float = 0.0
+    restarts: int = 1
 
     def __post_init__(self) -> None:
         if self.objective not in OBJECTIVES:
@@ -72,7 +75,7 @@ class IdentificationConfig:
                              f"got {self.objective!r}")
         positive = ("pw_lags", "angle_lags", "hidden_units", "max_epochs", "lbfgs_iter",
                     "window_samples", "window_stride", "windows_per_epoch", "batch_windows",
-                    "patience")
+                    "patience", "restarts")
         for name in positive:
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")

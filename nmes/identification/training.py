@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import itertools
 import os
 from collections.abc import Callable, Sequence
 
@@ -51,16 +52,26 @@ def fit(series: Sequence[Series], config: IdentificationConfig, seed: int,
         train_part, val_part = [s for s in series if len(s) >= min_len], []
     data = dataset_from_series(train_part, m, n, config.time_input, config.ts_s)
     norm = Standardisation.fit(data, config.residual)
-    net = NarxNet(m, n, config.hidden_units, config.residual, norm, config.time_input,
-                  config.monotone_pw)
     # anchors after the standardisation: they add knowledge, not a shift of the data's scale
     train_part = [*train_part, *rest_anchors(train_part, config)]
-    if config.objective == "one_step":
-        _fit_one_step(net, train_part, val_part, config, config.max_epochs, gen, progress, 0)
-    else:
-        _fit_one_step(net, train_part, [], config, WARM_START_EPOCHS, gen, progress, 0)
-        _fit_free_run(net, train_part, val_part, config, gen, progress, WARM_START_EPOCHS)
-    return net
+    epochs = itertools.count()
+    report = None if progress is None else (lambda _e, loss: progress(next(epochs), loss))
+    best: tuple[float, NarxNet] | None = None
+    # Restarts draw their initial weights from the same seeded stream: one seed, one model.
+    for _ in range(config.restarts):
+        net = NarxNet(m, n, config.hidden_units, config.residual, norm, config.time_input,
+                      config.monotone_pw)
+        if config.objective == "one_step":
+            val = _fit_one_step(net, train_part, val_part, config, config.max_epochs, gen,
+                                report, 0)
+        else:
+            _fit_one_step(net, train_part, [], config, WARM_START_EPOCHS, gen, report, 0)
+            val = _fit_free_run(net, train_part, val_part, config, gen, report,
+                                WARM_START_EPOCHS)
+        if best is None or val < best[0]:
+            best = (val, net)
+    assert best is not None
+    return best[1]
 
 
 def rest_anchors(part: Sequence[Series], config: IdentificationConfig) -> list[Series]:
@@ -90,8 +101,10 @@ def _penalty(net: NarxNet, weight_decay: float) -> torch.Tensor:
 
 def _fit_one_step(net: NarxNet, train_part: Sequence[Series], val_part: Sequence[Series],
                   config: IdentificationConfig, epochs: int, gen: torch.Generator,
-                  progress: Progress | None, first_epoch: int) -> None:
-    """Series-parallel training: full-batch L-BFGS on the standardised one-step MSE."""
+                  progress: Progress | None, first_epoch: int) -> float:
+    """Series-parallel training: full-batch L-BFGS on the standardised one-step MSE.
+
+    Returns the best validation loss (inf without validation data)."""
     z, y = _one_step_tensors(net, train_part, config)
     z_val, y_val = _one_step_tensors(net, val_part, config) if val_part else (None, None)
     noise_cols = slice(config.pw_lags, config.pw_lags + config.angle_lags)
@@ -123,6 +136,7 @@ def _fit_one_step(net: NarxNet, train_part: Sequence[Series], val_part: Sequence
             if stopper.update(val):
                 break
     stopper.restore()
+    return stopper.best
 
 
 def _windows(part: Sequence[Series], length: int, stride: int, lag: int, ts_s: float = 0.02
@@ -145,18 +159,20 @@ def _windows(part: Sequence[Series], length: int, stride: int, lag: int, ts_s: f
 
 def _fit_free_run(net: NarxNet, train_part: Sequence[Series], val_part: Sequence[Series],
                   config: IdentificationConfig, gen: torch.Generator,
-                  progress: Progress | None, first_epoch: int) -> None:
-    """Simulation-error training: BPTT through free runs of windows, early stopping."""
+                  progress: Progress | None, first_epoch: int) -> float:
+    """Simulation-error training: BPTT through free runs of windows, early stopping.
+
+    Returns the best validation free-run MSE (deg^2; inf without validation data)."""
     net.to(FREE_RUN_DTYPE)
     try:
-        _free_run_epochs(net, train_part, val_part, config, gen, progress, first_epoch)
+        return _free_run_epochs(net, train_part, val_part, config, gen, progress, first_epoch)
     finally:
         net.to(DTYPE)
 
 
 def _free_run_epochs(net: NarxNet, train_part: Sequence[Series], val_part: Sequence[Series],
                      config: IdentificationConfig, gen: torch.Generator,
-                     progress: Progress | None, first_epoch: int) -> None:
+                     progress: Progress | None, first_epoch: int) -> float:
     lag = config.max_lag
     longest = max(len(s) for s in train_part) - lag
     length = max(1, min(config.window_samples, longest))
@@ -187,6 +203,7 @@ def _free_run_epochs(net: NarxNet, train_part: Sequence[Series], val_part: Seque
                                                      config.ts_s)):
             break
     stopper.restore()
+    return stopper.best
 
 
 def _free_run_mse(net: NarxNet, part: Sequence[Series], lag: int, length: int,

@@ -186,6 +186,27 @@ def test_progress_reports_a_falling_loss_and_can_cancel() -> None:
     assert calls == [0, 1]
 
 
+def test_restarts_keep_the_best_validated_network_deterministically() -> None:
+    runs = [synthetic_run(1, 8.0)]
+    cfg = dataclasses.replace(SMALL_FREE, restarts=3)
+    one: list[int] = []
+    three: list[int] = []
+    single = train(runs, SMALL_FREE, seed=2, progress=lambda e, lo: one.append(e))
+    a = train(runs, cfg, seed=2, progress=lambda e, lo: three.append(e))
+    b = train(runs, cfg, seed=2)
+    np.testing.assert_array_equal(a.narx.w1, b.narx.w1)
+    assert three == list(range(len(three))) and len(three) > len(one)
+    # the first restart is the single run: the kept network validates at least as well
+    from nmes.identification.dataset import resample, split_series
+    from nmes.identification.torch_narx import net_from_narx
+    from nmes.identification.training import _free_run_mse
+
+    _, val = split_series([resample(r, 0.02) for r in runs], (0.85, 0.15), 3)
+    scores = [_free_run_mse(net_from_narx(m.narx).float(), val, 2, 250)
+              for m in (single, a)]
+    assert scores[1] <= scores[0] * (1 + 1e-5)
+
+
 def test_one_step_model_fits_a_synthetic_plant() -> None:
     runs = [synthetic_run(i, 20.0) for i in range(3)]
     model = train(runs[:2], dataclasses.replace(SMALL, max_epochs=20), holdout=runs[2:])
