@@ -9,7 +9,11 @@ Two experiments, each a function returning rows and a command-line entry point:
   for the paper's tuned and empirical gains, compare with what the knee really does with them,
   tune with the IGA on the model and run the tuned gains on the knee.
 
-Run ``python -m nmes.identification.experiments rotations|knee --config NAME [--set k=v ...]``;
+- **static**: the angle after 5 s of constant PW, model vs knee (healthy knee 0), PW 0 to the
+  upper bound: how the model extrapolates outside the identification run's PW range.
+
+Run ``python -m nmes.identification.experiments rotations|knee|static --config NAME
+[--set k=v ...]``;
 ``--set`` overrides fields of the configuration (e.g. ``--set time_input=true``).
 This module is not imported by ``nmes.identification``: it pulls in the plant, the protocols
 and the tuner.
@@ -141,6 +145,27 @@ def knee_rows(config: IdentificationConfig, *, with_rho_tests: bool = False,
     return rows
 
 
+def static_map_rows(config: IdentificationConfig, condition: str = "healthy", knee_seed: int = 0,
+                    seed: int = 0, pw_step_us: float = 20.0) -> list[dict[str, Any]]:
+    """Angle after 5 s of constant PW from rest: the model's free run vs the knee's step test.
+
+    The model is trained on the identification run of :func:`first_session`; PW goes from 0 to
+    the session's upper bound.
+    """
+    from nmes.protocols import StepTest, angle_reached_deg
+
+    s = first_session(condition, knee_seed)
+    narx = train([s.identification], config, seed=seed).narx
+    n = round(5.0 / narx.ts_s)
+    rows = []
+    for pw in np.arange(0.0, s.pw_upper_us + 1e-9, pw_step_us):
+        sim = narx.free_run(np.full(n, pw), np.zeros(config.max_lag))
+        step = execute(StepTest(float(pw), duration_s=5.0), copy.deepcopy(s.knee))
+        rows.append({"pw_us": float(pw), "model_deg": float(sim[-1]),
+                     "knee_deg": angle_reached_deg(step)})
+    return rows
+
+
 def _parse_value(text: str) -> Any:
     try:
         return json.loads(text)
@@ -169,7 +194,7 @@ def _print_rows(rows: list[dict[str, Any]]) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry point (see the module docstring)."""
     parser = argparse.ArgumentParser(prog="python -m nmes.identification.experiments")
-    parser.add_argument("experiment", choices=("rotations", "knee"))
+    parser.add_argument("experiment", choices=("rotations", "knee", "static"))
     parser.add_argument("--config", default="default")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--rho-tests", action="store_true",
@@ -182,6 +207,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         _print_rows(rows)
         rmse = [r["free_run_rmse_deg"] for r in rows]
         print(f"mean free-run RMSE {np.mean(rmse):.2f} deg")
+    elif args.experiment == "static":
+        _print_rows(static_map_rows(cfg, seed=args.seed))
     else:
         rows = knee_rows(cfg, with_rho_tests=args.rho_tests, seed=args.seed)
         _print_rows(rows)
