@@ -103,9 +103,21 @@ class GainBox:
         return {n: [lo, hi] for n, lo, hi in zip(GAIN_NAMES, self.lower, self.upper, strict=True)}
 
 
-DEFAULT_BOX = GainBox(lower=(0.5, 1.0, 15.0, 1.0), upper=(5.0, 7.0, 80.0, 8.0))
-"""SPEC 5's default box: alpha1 > 1/2 and alpha2 > 1 (RISE conditions), ks and beta spanning the
-study's tuned gains (ks 20-77, beta 1.0-5.5) with margin."""
+SPEC_BOX = GainBox(lower=(0.5, 1.0, 15.0, 1.0), upper=(5.0, 7.0, 80.0, 8.0))
+"""SPEC 5's suggested box: alpha1 > 1/2 and alpha2 > 1 (RISE conditions), ks and beta spanning
+the paper's tuned gains (ks 20-77, beta 1.0-5.5) with margin."""
+
+DEFAULT_BOX = GainBox(lower=(0.5, 1.0, 15.0, 1.0), upper=(4.0, 5.0, 40.0, 8.0))
+"""The box the tuner uses by default: SPEC 5's lower bounds, upper bounds alpha1 4, alpha2 5,
+ks 40 (SPEC: 5, 7, 80). On the in-silico study (docs/tuning.md) the identified models rank gain
+sets almost at random on the knee, and the top of SPEC's box is where the IGA found the model's
+errors to exploit: gains that oscillate on the knee (about 1 Hz) that the model says track well.
+Within this box a random gain set already tracks better than the empirical sets."""
+
+PW_VARIATION_WEIGHT_DEG = 10.0
+"""Weight of the PW-variation term of the tuning cost (deg per unit of
+:func:`pw_variation_per_s`): a controller that sweeps its whole PW range once a second
+(about 2 per second) pays about 20 deg, a smooth sine tracker (about 0.1-0.2) 1-2 deg."""
 
 
 @dataclass(frozen=True)
@@ -171,9 +183,62 @@ def preset_settings(preset: str | IgaSettings) -> IgaSettings:
 
 # --- objective -------------------------------------------------------------------------------
 
-class Objective:
-    """Closed-loop cost of gain sets on one model and one reference (SPEC 5), with a counter.
+def pw_variation_per_s(t_s: npt.ArrayLike, pw_us: npt.ArrayLike, pw_upper_us: float,
+                       ) -> FloatArray:
+    """Total variation of the PW per second of run, as a fraction of the upper bound.
 
+    sum_k |PW[k] - PW[k-1]| / (duration x PW_upper), per row of ``pw_us`` (B, N): 0 for a
+    constant PW, about 2 for a PW that sweeps 0 -> bound -> 0 once a second.
+    """
+    t = np.asarray(t_s, dtype=np.float64)
+    pw = np.atleast_2d(np.asarray(pw_us, dtype=np.float64))
+    if pw.shape[1] != t.size or t.size < 2:
+        raise ValueError("pw_us rows and t_s must have one length of at least 2 samples")
+    if not pw_upper_us > 0:
+        raise ValueError(f"pw_upper_us must be > 0, got {pw_upper_us}")
+    duration_s = float(t[-1] - t[0])
+    return np.asarray(np.sum(np.abs(np.diff(pw, axis=1)), axis=1) / (duration_s * pw_upper_us))
+
+
+@dataclass(frozen=True)
+class TuningCost:
+    """The tuner's cost of each run: SPEC 5's J (with its penalties) + the PW-variation term.
+
+    Attributes
+    ----------
+    cost : (B,) what the tuner minimises: ``breakdown.cost + weight x pw_variation_per_s``;
+        an unstable run keeps :data:`nmes.simulation.UNSTABLE_COST`.
+    breakdown : SPEC 5's J = RMSE + transient RMSE and its penalties (nmes.simulation).
+    pw_variation_per_s : (B,) see :func:`pw_variation_per_s`.
+    """
+
+    cost: FloatArray
+    breakdown: CostBreakdown
+    pw_variation_per_s: FloatArray
+
+
+def tuning_cost(result: ClosedLoopResult, transient_s: float, pw_upper_us: float,
+                pw_variation_weight: float = PW_VARIATION_WEIGHT_DEG) -> TuningCost:
+    """Cost of simulated runs: J (SPEC 5) + ``pw_variation_weight`` x PW variation.
+
+    The added term penalises PW chattering, which the identified models do not predict well
+    (they are trained on slowly varying PW): on the virtual knee, gain sets that chatter on the
+    model oscillate (docs/tuning.md). ``pw_variation_weight = 0`` gives SPEC 5's J alone.
+    """
+    if not (math.isfinite(pw_variation_weight) and pw_variation_weight >= 0):
+        raise ValueError(f"pw_variation_weight must be finite and >= 0, got "
+                         f"{pw_variation_weight}")
+    breakdown = result_cost(result, transient_s)
+    tv = pw_variation_per_s(result.t_s, result.pw_us, pw_upper_us)
+    cost = np.where(breakdown.unstable, breakdown.cost,
+                    breakdown.cost + pw_variation_weight * tv)
+    return TuningCost(cost=cost, breakdown=breakdown, pw_variation_per_s=tv)
+
+
+class Objective:
+    """Tuning cost of gain sets on one model and one reference, with a counter.
+
+    The cost is :func:`tuning_cost`: SPEC 5's J plus ``pw_variation_weight`` x the PW variation.
     Calling it simulates a batch on the fast path and returns the costs;
     :meth:`resimulate` runs the float64 reference path for what is shown or stored.
     """
@@ -182,38 +247,49 @@ class Objective:
         self, model: NarxMlp, reference: Reference | str,
         condition: Condition | str = Condition.HEALTHY, *, pw0_us: float, pw_upper_us: float,
         ts_s: float = DEFAULT_TS_S, tau_s: float = DEFAULT_TAU_S, duration_s: float | None = None,
+        pw_variation_weight: float = PW_VARIATION_WEIGHT_DEG,
     ) -> None:
         self.model = model
         self.reference = Reference(reference).value
         self.condition = Condition(condition).value
         self.transient_s = transient_s_of(self.reference)
+        self.pw_upper_us = float(pw_upper_us)
+        self.pw_variation_weight = float(pw_variation_weight)
         self.sim_kwargs: dict[str, Any] = dict(
             condition=self.condition, pw0_us=pw0_us, pw_upper_us=pw_upper_us, ts_s=ts_s,
             tau_s=tau_s, duration_s=duration_s)
         self.evaluations = 0
         self.reference_evaluations = 0
 
+    def _cost(self, result: ClosedLoopResult) -> TuningCost:
+        return tuning_cost(result, self.transient_s, self.pw_upper_us, self.pw_variation_weight)
+
     def __call__(self, genes: npt.ArrayLike) -> FloatArray:
         """Fast-path costs of the rows of ``genes`` (B, 4)."""
         g = np.atleast_2d(np.asarray(genes, dtype=np.float64))
         result = simulate_closed_loop(self.model, g, self.reference, fast=True, **self.sim_kwargs)
         self.evaluations += g.shape[0]
-        return result_cost(result, self.transient_s).cost
+        return self._cost(result).cost
 
-    def resimulate(self, genes: npt.ArrayLike) -> tuple[ClosedLoopResult, CostBreakdown]:
+    def resimulate(self, genes: npt.ArrayLike) -> tuple[ClosedLoopResult, TuningCost]:
         """Reference-path trajectories and costs of the rows of ``genes``."""
         g = np.atleast_2d(np.asarray(genes, dtype=np.float64))
         result = simulate_closed_loop(self.model, g, self.reference, fast=False,
                                       **self.sim_kwargs)
         self.reference_evaluations += g.shape[0]
-        return result, result_cost(result, self.transient_s)
+        return result, self._cost(result)
 
 
 # --- results ---------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
 class Candidate:
-    """One ranked gain set with its reference-path simulation."""
+    """One ranked gain set with its reference-path simulation.
+
+    ``cost`` is the tuner's cost (:func:`tuning_cost`, the ranking), ``rmse_deg`` and
+    ``transient_rmse_deg`` the two terms of SPEC 5's J, ``pw_variation_per_s`` the added term's
+    measure (NaN when unknown), ``fast_cost`` the fast path's cost.
+    """
 
     gains: RiseGains
     cost: float
@@ -223,6 +299,7 @@ class Candidate:
     t_s: FloatArray = field(repr=False)
     angle_deg: FloatArray = field(repr=False)
     pw_us: FloatArray = field(repr=False)
+    pw_variation_per_s: float = math.nan
 
     def to_dict(self, *, trajectories: bool = False) -> dict[str, Any]:
         """JSON-ready dict; the trajectories (lists, NaN as null) only when asked."""
@@ -232,6 +309,7 @@ class Candidate:
             "rmse_deg": _finite_or_none(self.rmse_deg),
             "transient_rmse_deg": _finite_or_none(self.transient_rmse_deg),
             "fast_cost": _finite_or_none(self.fast_cost),
+            "pw_variation_per_s": _finite_or_none(self.pw_variation_per_s),
         }
         if trajectories:
             d["angle_deg"] = [_finite_or_none(v) for v in self.angle_deg.tolist()]
@@ -486,6 +564,7 @@ def tune_iga(
     *, pw0_us: float, pw_upper_us: float, preset: str | IgaSettings = "first-session",
     seed: int = 0, progress: ProgressCallback | None = None, box: GainBox = DEFAULT_BOX,
     ts_s: float = DEFAULT_TS_S, tau_s: float = DEFAULT_TAU_S, duration_s: float | None = None,
+    pw_variation_weight: float = PW_VARIATION_WEIGHT_DEG,
 ) -> TuningResult:
     """Tune the RISE gains of ``model`` for one reference with the IGA.
 
@@ -498,9 +577,12 @@ def tune_iga(
     seed : seed of the numpy Generator; the same seed gives the same result.
     progress : called as ``progress(generation, best_cost)`` after every generation; an
         exception raised inside it propagates and so cancels the tuning.
-    box : bounds of the gains (stage I).
+    box : bounds of the gains (stage I); :data:`DEFAULT_BOX` (narrower than
+        :data:`SPEC_BOX`, see its note).
     ts_s, tau_s, duration_s : controller sample time, derivative filter constant, run length
         (default: the condition's run length).
+    pw_variation_weight : weight of the PW-variation term of the cost (:func:`tuning_cost`);
+        0 gives SPEC 5's J alone.
 
     Returns
     -------
@@ -509,7 +591,8 @@ def tune_iga(
     settings = preset_settings(preset)
     start = time.perf_counter()
     objective = Objective(model, reference, condition, pw0_us=pw0_us, pw_upper_us=pw_upper_us,
-                          ts_s=ts_s, tau_s=tau_s, duration_s=duration_s)
+                          ts_s=ts_s, tau_s=tau_s, duration_s=duration_s,
+                          pw_variation_weight=pw_variation_weight)
     genes, costs = run_iga(objective, box, settings, np.random.default_rng(seed), progress)
     meta = {"preset": preset if isinstance(preset, str) else None,
             "population": settings.population, "mutation_rate": settings.mutation_rate,
@@ -521,17 +604,18 @@ def tune_iga(
 def _finalise(optimizer: str, objective: Objective, genes: FloatArray, fast_costs: FloatArray,
               seed: int, box: GainBox, settings: dict[str, Any], start: float) -> TuningResult:
     """Re-simulate the finalists on the reference path and rank them by that cost."""
-    result, breakdown = objective.resimulate(genes)
-    order = np.argsort(breakdown.cost, kind="stable")
+    result, tc = objective.resimulate(genes)
+    order = np.argsort(tc.cost, kind="stable")
     candidates = [
-        Candidate(gains=RiseGains(*(float(v) for v in genes[i])), cost=float(breakdown.cost[i]),
-                  rmse_deg=float(breakdown.rmse_deg[i]),
-                  transient_rmse_deg=float(breakdown.transient_rmse_deg[i]),
+        Candidate(gains=RiseGains(*(float(v) for v in genes[i])), cost=float(tc.cost[i]),
+                  rmse_deg=float(tc.breakdown.rmse_deg[i]),
+                  transient_rmse_deg=float(tc.breakdown.transient_rmse_deg[i]),
                   fast_cost=float(fast_costs[i]), t_s=result.t_s, angle_deg=result.angle_deg[i],
-                  pw_us=result.pw_us[i])
+                  pw_us=result.pw_us[i], pw_variation_per_s=float(tc.pw_variation_per_s[i]))
         for i in order
     ]
-    rel = np.abs(fast_costs - breakdown.cost) / np.maximum(np.abs(breakdown.cost), 1e-12)
+    settings = {**settings, "pw_variation_weight": objective.pw_variation_weight}
+    rel = np.abs(fast_costs - tc.cost) / np.maximum(np.abs(tc.cost), 1e-12)
     return TuningResult(
         optimizer=optimizer, reference=objective.reference, condition=objective.condition,
         seed=seed, candidates=candidates, evaluations=objective.evaluations,
@@ -556,7 +640,7 @@ def tune_cmaes(
     preset: str | IgaSettings = "first-session", seed: int = 0,
     progress: ProgressCallback | None = None, box: GainBox = DEFAULT_BOX,
     ts_s: float = DEFAULT_TS_S, tau_s: float = DEFAULT_TAU_S, duration_s: float | None = None,
-    n_candidates: int | None = None,
+    n_candidates: int | None = None, pw_variation_weight: float = PW_VARIATION_WEIGHT_DEG,
 ) -> TuningResult:
     """Tune with CMA-ES (``cmaes`` package) on the same box, objective and budget as the IGA.
 
@@ -571,7 +655,8 @@ def tune_cmaes(
     n_eval = _budget(budget, preset)
     start = time.perf_counter()
     objective = Objective(model, reference, condition, pw0_us=pw0_us, pw_upper_us=pw_upper_us,
-                          ts_s=ts_s, tau_s=tau_s, duration_s=duration_s)
+                          ts_s=ts_s, tau_s=tau_s, duration_s=duration_s,
+                          pw_variation_weight=pw_variation_weight)
     opt = CMA(mean=np.full(4, 0.5), sigma=0.25, bounds=np.tile([0.0, 1.0], (4, 1)), seed=seed)
     gens = _Generations(progress)
     seen_g, seen_c = [], []
@@ -596,14 +681,15 @@ def tune_random(
     *, pw0_us: float, pw_upper_us: float, budget: int | None = None,
     preset: str | IgaSettings = "first-session", seed: int = 0, box: GainBox = DEFAULT_BOX,
     ts_s: float = DEFAULT_TS_S, tau_s: float = DEFAULT_TAU_S, duration_s: float | None = None,
-    n_candidates: int | None = None,
+    n_candidates: int | None = None, pw_variation_weight: float = PW_VARIATION_WEIGHT_DEG,
 ) -> TuningResult:
     """Baseline: ``budget`` gain sets drawn uniformly in the box, the best returned."""
     settings = preset_settings(preset)
     n_eval = _budget(budget, preset)
     start = time.perf_counter()
     objective = Objective(model, reference, condition, pw0_us=pw0_us, pw_upper_us=pw_upper_us,
-                          ts_s=ts_s, tau_s=tau_s, duration_s=duration_s)
+                          ts_s=ts_s, tau_s=tau_s, duration_s=duration_s,
+                          pw_variation_weight=pw_variation_weight)
     genes = box.sample(np.random.default_rng(seed), n_eval)
     genes, costs = unique_rows(genes, objective(genes), box)
     keep = settings.generations if n_candidates is None else n_candidates

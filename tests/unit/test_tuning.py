@@ -12,10 +12,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from nmes.narx import NarxMlp
-from nmes.simulation import UNSTABLE_COST
+from nmes.simulation import UNSTABLE_COST, result_cost, simulate_closed_loop, transient_s_of
 from nmes.tuning import (
     DEFAULT_BOX,
     PRESETS,
+    PW_VARIATION_WEIGHT_DEG,
+    SPEC_BOX,
     GainBox,
     IgaSettings,
     accept_children,
@@ -24,12 +26,14 @@ from nmes.tuning import (
     fast_ga,
     is_duplicate,
     mutate,
+    pw_variation_per_s,
     real_initial_population,
     replace_two_worst,
     run_iga,
     tune_cmaes,
     tune_iga,
     tune_random,
+    tuning_cost,
 )
 from nmes_cli.main import main
 from tests.unit.test_simulation import first_order_model
@@ -63,8 +67,11 @@ def test_presets_match_the_paper() -> None:
 
 
 def test_default_box_is_the_documented_one() -> None:
-    assert DEFAULT_BOX.lower == (0.5, 1.0, 15.0, 1.0)
-    assert DEFAULT_BOX.upper == (5.0, 7.0, 80.0, 8.0)
+    assert SPEC_BOX.lower == (0.5, 1.0, 15.0, 1.0)
+    assert SPEC_BOX.upper == (5.0, 7.0, 80.0, 8.0)
+    # docs/tuning.md: SPEC's lower bounds, the top of SPEC's box cut off
+    assert DEFAULT_BOX.lower == SPEC_BOX.lower
+    assert DEFAULT_BOX.upper == (4.0, 5.0, 40.0, 8.0)
     with pytest.raises(ValueError, match="lower < upper"):
         GainBox(lower=(1.0, 1.0, 1.0, 1.0), upper=(0.5, 2.0, 2.0, 2.0))
 
@@ -194,9 +201,12 @@ def test_iga_beats_random_sampling_on_the_same_budget_cheap_objective() -> None:
 def test_iga_beats_random_sampling_on_a_model(model: NarxMlp) -> None:
     # later-session budget (130 runs), step reference: where the GA has room to work; with the
     # first-session budget (32 runs) the IGA and random sampling are about even on this model.
+    # SPEC's box and J alone: the optimiser's test (in the narrower default box with the PW
+    # term, the two are about even on this model too; docs/tuning.md)
     iga, rnd = [], []
     for seed in range(4):
-        kw = {"preset": "later-session", "seed": seed, "duration_s": 20.0, **PW}
+        kw = {"preset": "later-session", "seed": seed, "duration_s": 20.0, "box": SPEC_BOX,
+              "pw_variation_weight": 0.0, **PW}
         iga.append(tune_iga(model, "step", **kw).best.cost)
         rnd.append(tune_random(model, "step", **kw).best.cost)
     print(f"best cost, IGA {np.round(iga, 3)} vs random {np.round(rnd, 3)}")
@@ -309,3 +319,62 @@ def test_cli_cmaes_and_errors(tmp_path: Path, model: NarxMlp,
     assert "cannot read the model" in capsys.readouterr().err
     assert main([*args[:4], "--rho-min", "350", "--pw-upper", "300"]) == 2
     assert "pw0_us" in capsys.readouterr().err
+
+
+def test_pw_variation_per_s() -> None:
+    t = np.arange(101) * 0.01  # 1 s
+    flat = np.full(101, 150.0)
+    # 0 -> 300 -> 0 us once in 1 s with a 300 us bound: variation 600 us = 2 bounds per s
+    sweep = np.concatenate([np.linspace(0.0, 300.0, 51), np.linspace(300.0, 0.0, 51)[1:]])
+    np.testing.assert_allclose(pw_variation_per_s(t, np.stack([flat, sweep]), 300.0), [0.0, 2.0])
+    with pytest.raises(ValueError, match="one length"):
+        pw_variation_per_s(t, flat[:-1], 300.0)
+    with pytest.raises(ValueError, match="pw_upper_us"):
+        pw_variation_per_s(t, flat, 0.0)
+
+
+def test_tuning_cost_adds_the_weighted_pw_variation(model: NarxMlp) -> None:
+    gains = np.array([[1.0, 2.0, 30.0, 5.0], [4.0, 5.0, 40.0, 8.0]])
+    res = simulate_closed_loop(model, gains, "sine", duration_s=10.0, **PW)
+    j = result_cost(res, transient_s_of("sine")).cost
+    tv = pw_variation_per_s(res.t_s, res.pw_us, PW["pw_upper_us"])
+    assert np.all(tv > 0)
+    plain = tuning_cost(res, transient_s_of("sine"), PW["pw_upper_us"], 0.0)
+    np.testing.assert_array_equal(plain.cost, j)
+    weighted = tuning_cost(res, transient_s_of("sine"), PW["pw_upper_us"])
+    np.testing.assert_allclose(weighted.cost, j + PW_VARIATION_WEIGHT_DEG * tv)
+    with pytest.raises(ValueError, match="pw_variation_weight"):
+        tuning_cost(res, transient_s_of("sine"), PW["pw_upper_us"], -1.0)
+
+
+def test_unstable_runs_keep_their_penalty_whatever_the_pw_variation() -> None:
+    diverging = NarxMlp(1, 1, 0.02, w1=np.zeros((2, 2)), b1=np.zeros(2), w2=np.zeros(2),
+                        b2=1.0, x_mean=np.zeros(2), x_std=np.ones(2), y_mean=0.0, y_std=1.0,
+                        residual=True)
+    res = simulate_closed_loop(diverging, [[1.0, 2.0, 30.0, 5.0]], "sine", duration_s=10.0, **PW)
+    assert tuning_cost(res, transient_s_of("sine"), PW["pw_upper_us"]).cost[0] == UNSTABLE_COST
+
+
+def test_candidates_report_the_cost_they_are_ranked_by(model: NarxMlp) -> None:
+    res = tune_iga(model, "sine", seed=2, duration_s=10.0, **PW)
+    assert res.settings["pw_variation_weight"] == PW_VARIATION_WEIGHT_DEG
+    for c in res.candidates:
+        j = c.rmse_deg + c.transient_rmse_deg
+        assert c.pw_variation_per_s > 0
+        assert c.cost == pytest.approx(j + PW_VARIATION_WEIGHT_DEG * c.pw_variation_per_s)
+        assert c.to_dict()["pw_variation_per_s"] == c.pw_variation_per_s
+    # weight 0: SPEC 5's J alone ranks the candidates
+    plain = tune_iga(model, "sine", seed=2, duration_s=10.0, pw_variation_weight=0.0, **PW)
+    assert all(c.cost == pytest.approx(c.rmse_deg + c.transient_rmse_deg)
+               for c in plain.candidates)
+
+
+def test_the_pw_variation_term_steers_the_tuner_to_smoother_pw(model: NarxMlp) -> None:
+    kw = {"preset": "later-session", "duration_s": 20.0, "box": SPEC_BOX, **PW}
+    smooth, plain = [], []
+    for seed in range(3):
+        smooth.append(tune_iga(model, "step", seed=seed, pw_variation_weight=100.0, **kw)
+                      .best.pw_variation_per_s)
+        plain.append(tune_iga(model, "step", seed=seed, pw_variation_weight=0.0, **kw)
+                     .best.pw_variation_per_s)
+    assert np.mean(smooth) < np.mean(plain)
