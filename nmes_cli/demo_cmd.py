@@ -197,7 +197,10 @@ def run_web(args: argparse.Namespace) -> int:
         port = free_port(args.host)
         print(f"port {args.port} is taken: using {port}")
     demo = Demo(data_dir=data_dir, host=args.host, port=port)
-    signal.signal(signal.SIGTERM, _raise_interrupt)  # a supervisor's stop = Ctrl-C
+    # Ctrl-C even when started from a shell that ignores SIGINT in background jobs; a
+    # supervisor's stop (SIGTERM) is the same
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         token, summary = prepare_data(demo)
         start_processes(demo, token)
