@@ -41,12 +41,21 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
-def _start(data_dir: Path, port: int, log: Path) -> tuple[subprocess.Popen[bytes], str]:
-    """Start ``nmes demo`` and wait for its banner; (process, everything it printed)."""
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _start(data_dir: Path, port: int, log: Path, *, sigint_ignored: bool = False
+           ) -> tuple[subprocess.Popen[bytes], str]:
+    """Start ``nmes demo`` and wait for its banner; (process, everything it printed).
+
+    ``sigint_ignored``: as a shell starts a background job (``make demo &``).
+    """
     out = open(log, "wb")  # noqa: SIM115  (closed with the process)
     proc = subprocess.Popen(nmes("demo", "--data-dir", str(data_dir), "--port", str(port)),
                             cwd=REPO_ROOT, env=base_env(), stdin=subprocess.DEVNULL, stdout=out,
-                            stderr=subprocess.STDOUT)
+                            stderr=subprocess.STDOUT,
+                            preexec_fn=_ignore_sigint if sigint_ignored else None)
     deadline = time.monotonic() + START_TIMEOUT_S
     while time.monotonic() < deadline:
         printed = log.read_text(errors="replace")
@@ -120,8 +129,9 @@ def test_demo_serves_the_seeded_clinic_and_ctrl_c_stops_everything(tmp_path: Pat
     assert "stopped: api (exit 0), worker (exit 0), bridge (exit 0)" in \
         (tmp_path / "demo-1.log").read_text()
 
-    # a second start reuses the data: no new simulation, the same patients
-    proc, printed = _start(data_dir, port, tmp_path / "demo-2.log")
+    # a second start reuses the data: no new simulation, the same patients; Ctrl-C works
+    # even when the demo was started with SIGINT ignored
+    proc, printed = _start(data_dir, port, tmp_path / "demo-2.log", sigint_ignored=True)
     try:
         assert "seeded before" in printed and "seeding" not in printed
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
