@@ -36,6 +36,7 @@ from nmes.control import DEFAULT_TAU_S, DEFAULT_TS_S, RiseGains
 from nmes.narx import NarxMlp
 from nmes.references import Condition, Reference
 from nmes.simulation import (
+    NON_TRACKING_COST,
     ClosedLoopResult,
     CostBreakdown,
     result_cost,
@@ -113,6 +114,10 @@ ks 40 (SPEC: 5, 7, 80). On the in-silico study (docs/tuning.md) the identified m
 sets almost at random on the knee, and the top of SPEC's box is where the IGA found the model's
 errors to exploit: gains that oscillate on the knee (about 1 Hz) that the model says track well.
 Within this box a random gain set already tracks better than the empirical sets."""
+
+NON_TRACKING_CENTRE_WEIGHT_DEG = 10.0
+"""Among gain sets that never track on the model, each unit of :func:`centre_distance` costs
+this much (deg): the tuner then prefers the box's centre."""
 
 PW_VARIATION_WEIGHT_DEG = 10.0
 """Weight of the PW-variation term of the tuning cost (deg per unit of
@@ -206,8 +211,10 @@ class TuningCost:
 
     Attributes
     ----------
-    cost : (B,) what the tuner minimises: ``breakdown.cost + weight x pw_variation_per_s``;
-        an unstable run keeps :data:`nmes.simulation.UNSTABLE_COST`.
+    cost : (B,) what the tuner minimises: ``breakdown.cost + weight x pw_variation_per_s``
+        for a run that tracks (comes within the band at least once); an unstable or a
+        non-tracking run keeps its SPEC 5 cost (:data:`nmes.simulation.UNSTABLE_COST`,
+        :data:`nmes.simulation.NON_TRACKING_COST` + J).
     breakdown : SPEC 5's J = RMSE + transient RMSE and its penalties (nmes.simulation).
     pw_variation_per_s : (B,) see :func:`pw_variation_per_s`.
     """
@@ -217,28 +224,50 @@ class TuningCost:
     pw_variation_per_s: FloatArray
 
 
+def centre_distance(genes: npt.ArrayLike, box: GainBox) -> FloatArray:
+    """Distance of each gain set to the box's centre, in box widths: 0 at the centre, 1 at a
+    corner (the box scaled to [0, 1]^4)."""
+    g = np.atleast_2d(np.asarray(genes, dtype=np.float64))
+    return np.asarray(np.sqrt(np.sum(((g - box.lo) / box.width - 0.5) ** 2, axis=1)))
+
+
 def tuning_cost(result: ClosedLoopResult, transient_s: float, pw_upper_us: float,
-                pw_variation_weight: float = PW_VARIATION_WEIGHT_DEG) -> TuningCost:
+                pw_variation_weight: float = PW_VARIATION_WEIGHT_DEG,
+                box: GainBox | None = None) -> TuningCost:
     """Cost of simulated runs: J (SPEC 5) + ``pw_variation_weight`` x PW variation.
 
     The added term penalises PW chattering, which the identified models do not predict well
     (they are trained on slowly varying PW): on the virtual knee, gain sets that chatter on the
-    model oscillate (docs/tuning.md). ``pw_variation_weight = 0`` gives SPEC 5's J alone.
+    model oscillate (docs/tuning.md). Only runs that track pay it.
+
+    A run that never tracks on the model costs NON_TRACKING_COST + J (SPEC 5's penalty); with
+    ``box``, NON_TRACKING_COST + :data:`NON_TRACKING_CENTRE_WEIGHT_DEG` x
+    :func:`centre_distance` instead: when the model says a reference is out of reach, its J
+    does not rank gain sets on the knee (docs/tuning.md), and the tuner falls back on moderate
+    gains. ``pw_variation_weight = 0`` and no ``box`` give SPEC 5's J alone.
     """
     if not (math.isfinite(pw_variation_weight) and pw_variation_weight >= 0):
         raise ValueError(f"pw_variation_weight must be finite and >= 0, got "
                          f"{pw_variation_weight}")
     breakdown = result_cost(result, transient_s)
     tv = pw_variation_per_s(result.t_s, result.pw_us, pw_upper_us)
-    cost = np.where(breakdown.unstable, breakdown.cost,
-                    breakdown.cost + pw_variation_weight * tv)
+    # Only runs that track pay for their PW's variation: when the model says no gain set comes
+    # within the band (e.g. a weak SCI knee's model below the step), the smoothness term would
+    # otherwise favour the most timid gains, which then never reach the reference.
+    cost = np.where(breakdown.tracking, breakdown.cost + pw_variation_weight * tv,
+                    breakdown.cost)
+    if box is not None:
+        fallback = NON_TRACKING_COST + NON_TRACKING_CENTRE_WEIGHT_DEG * centre_distance(
+            result.gains, box)
+        cost = np.where(~breakdown.tracking & ~breakdown.unstable, fallback, cost)
     return TuningCost(cost=cost, breakdown=breakdown, pw_variation_per_s=tv)
 
 
 class Objective:
     """Tuning cost of gain sets on one model and one reference, with a counter.
 
-    The cost is :func:`tuning_cost`: SPEC 5's J plus ``pw_variation_weight`` x the PW variation.
+    The cost is :func:`tuning_cost`: SPEC 5's J plus ``pw_variation_weight`` x the PW variation
+    (non-tracking runs ranked by their distance to the centre of ``box`` when one is given).
     Calling it simulates a batch on the fast path and returns the costs;
     :meth:`resimulate` runs the float64 reference path for what is shown or stored.
     """
@@ -247,9 +276,10 @@ class Objective:
         self, model: NarxMlp, reference: Reference | str,
         condition: Condition | str = Condition.HEALTHY, *, pw0_us: float, pw_upper_us: float,
         ts_s: float = DEFAULT_TS_S, tau_s: float = DEFAULT_TAU_S, duration_s: float | None = None,
-        pw_variation_weight: float = PW_VARIATION_WEIGHT_DEG,
+        pw_variation_weight: float = PW_VARIATION_WEIGHT_DEG, box: GainBox | None = None,
     ) -> None:
         self.model = model
+        self.box = box
         self.reference = Reference(reference).value
         self.condition = Condition(condition).value
         self.transient_s = transient_s_of(self.reference)
@@ -262,7 +292,8 @@ class Objective:
         self.reference_evaluations = 0
 
     def _cost(self, result: ClosedLoopResult) -> TuningCost:
-        return tuning_cost(result, self.transient_s, self.pw_upper_us, self.pw_variation_weight)
+        return tuning_cost(result, self.transient_s, self.pw_upper_us, self.pw_variation_weight,
+                           self.box)
 
     def __call__(self, genes: npt.ArrayLike) -> FloatArray:
         """Fast-path costs of the rows of ``genes`` (B, 4)."""
@@ -592,7 +623,7 @@ def tune_iga(
     start = time.perf_counter()
     objective = Objective(model, reference, condition, pw0_us=pw0_us, pw_upper_us=pw_upper_us,
                           ts_s=ts_s, tau_s=tau_s, duration_s=duration_s,
-                          pw_variation_weight=pw_variation_weight)
+                          pw_variation_weight=pw_variation_weight, box=box)
     genes, costs = run_iga(objective, box, settings, np.random.default_rng(seed), progress)
     meta = {"preset": preset if isinstance(preset, str) else None,
             "population": settings.population, "mutation_rate": settings.mutation_rate,
@@ -656,7 +687,7 @@ def tune_cmaes(
     start = time.perf_counter()
     objective = Objective(model, reference, condition, pw0_us=pw0_us, pw_upper_us=pw_upper_us,
                           ts_s=ts_s, tau_s=tau_s, duration_s=duration_s,
-                          pw_variation_weight=pw_variation_weight)
+                          pw_variation_weight=pw_variation_weight, box=box)
     opt = CMA(mean=np.full(4, 0.5), sigma=0.25, bounds=np.tile([0.0, 1.0], (4, 1)), seed=seed)
     gens = _Generations(progress)
     seen_g, seen_c = [], []
@@ -689,7 +720,7 @@ def tune_random(
     start = time.perf_counter()
     objective = Objective(model, reference, condition, pw0_us=pw0_us, pw_upper_us=pw_upper_us,
                           ts_s=ts_s, tau_s=tau_s, duration_s=duration_s,
-                          pw_variation_weight=pw_variation_weight)
+                          pw_variation_weight=pw_variation_weight, box=box)
     genes = box.sample(np.random.default_rng(seed), n_eval)
     genes, costs = unique_rows(genes, objective(genes), box)
     keep = settings.generations if n_candidates is None else n_candidates

@@ -12,15 +12,23 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from nmes.narx import NarxMlp
-from nmes.simulation import UNSTABLE_COST, result_cost, simulate_closed_loop, transient_s_of
+from nmes.simulation import (
+    NON_TRACKING_COST,
+    UNSTABLE_COST,
+    result_cost,
+    simulate_closed_loop,
+    transient_s_of,
+)
 from nmes.tuning import (
     DEFAULT_BOX,
+    NON_TRACKING_CENTRE_WEIGHT_DEG,
     PRESETS,
     PW_VARIATION_WEIGHT_DEG,
     SPEC_BOX,
     GainBox,
     IgaSettings,
     accept_children,
+    centre_distance,
     complete_ga,
     crossover,
     fast_ga,
@@ -353,6 +361,33 @@ def test_unstable_runs_keep_their_penalty_whatever_the_pw_variation() -> None:
                         residual=True)
     res = simulate_closed_loop(diverging, [[1.0, 2.0, 30.0, 5.0]], "sine", duration_s=10.0, **PW)
     assert tuning_cost(res, transient_s_of("sine"), PW["pw_upper_us"]).cost[0] == UNSTABLE_COST
+
+
+def test_non_tracking_runs_are_ranked_by_j_alone(model: NarxMlp) -> None:
+    # a reference far above what the model can reach: no gain set ever comes within the band
+    gains = np.array([[0.6, 1.1, 16.0, 1.1], [4.0, 5.0, 40.0, 8.0]])
+    res = simulate_closed_loop(model, gains, np.full(2000, 170.0), **PW)
+    tc = tuning_cost(res, transient_s_of("step"), PW["pw_upper_us"])
+    assert not np.any(tc.breakdown.tracking | tc.breakdown.unstable)
+    assert np.all(tc.pw_variation_per_s > 0)
+    np.testing.assert_array_equal(tc.cost, tc.breakdown.cost)
+    # with the box: the distance to its centre ranks them, the centre first
+    centre = DEFAULT_BOX.lo + 0.5 * DEFAULT_BOX.width
+    gains = np.vstack([gains, centre])
+    res = simulate_closed_loop(model, gains, np.full(2000, 170.0), **PW)
+    tc = tuning_cost(res, transient_s_of("step"), PW["pw_upper_us"], box=DEFAULT_BOX)
+    np.testing.assert_allclose(tc.cost, NON_TRACKING_COST + NON_TRACKING_CENTRE_WEIGHT_DEG
+                               * centre_distance(gains, DEFAULT_BOX))
+    assert np.argmin(tc.cost) == 2 and tc.cost[2] == NON_TRACKING_COST
+    assert centre_distance(DEFAULT_BOX.hi, DEFAULT_BOX)[0] == pytest.approx(1.0)
+
+
+def test_a_reference_out_of_reach_gives_moderate_gains(model: NarxMlp) -> None:
+    # a bound of 2 us: the leg never gets near the step on the model, whatever the gains
+    res = tune_iga(model, "step", seed=0, duration_s=10.0, pw0_us=1.0, pw_upper_us=2.0)
+    assert all(c.cost >= NON_TRACKING_COST for c in res.candidates)
+    far = [centre_distance(list(c.gains.as_tuple()), DEFAULT_BOX)[0] for c in res.candidates]
+    assert far == sorted(far) and far[0] < 0.5
 
 
 def test_candidates_report_the_cost_they_are_ranked_by(model: NarxMlp) -> None:
