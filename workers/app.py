@@ -32,12 +32,11 @@ def configure(new: WorkerSettings) -> Celery:
     _settings = new
     app.conf.update(celery_config(new))
     # connections made with the previous settings must not be reused
-    if app._pool is not None:
-        app._pool.force_close_all()
+    # (kombu keeps pools per broker URL: dropping the reference is enough, closing it would
+    # close a pool the same URL gets again)
     app._pool = None
-    amqp = app.__dict__.get("amqp")
-    if amqp is not None:
-        amqp._producer_pool = None
+    # the amqp helper caches the queues and router built from the old default queue
+    app.__dict__.pop("amqp", None)
     return app
 
 
