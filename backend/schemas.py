@@ -577,12 +577,31 @@ class ChooseIn(BaseModel):
     candidate_index: Annotated[int, Field(ge=0, le=1000)]
 
 
+class JobParams(BaseModel):
+    """What a clinician may say about a job; the workers complete the rest.
+
+    Network sizes and IGA settings are not open to requests (a worker's resources are the
+    clinic's): the configuration and the IGA preset are chosen by name.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+    run_ids: Annotated[list[IdField], Field(min_length=1, max_length=1000)] | None = None
+    seed: Annotated[int, Field(ge=0, le=2**31 - 1)] | None = None
+    config: Literal["paper", "default"] | None = None
+    references: Annotated[list[Literal["sine", "step"]], Field(min_length=1,
+                                                                max_length=2)] | None = None
+    reference: Literal["sine", "step"] | None = None
+    preset: Literal["first-session", "later-session"] | None = None
+    model_version_id: IdField | None = None
+    target: Literal["current", "next"] | None = None
+
+
 class JobIn(BaseModel):
     """Queue a background job for a patient."""
 
     kind: Literal["train_model", "tune_gains", "prepare_next_session"]
     session_id: IdField | None = None
-    params: dict[str, Any] = Field(default_factory=dict)
+    params: JobParams = Field(default_factory=JobParams)
 
 
 class JobOut(Orm):

@@ -25,7 +25,7 @@ from backend.schemas import (
     SessionOut,
     Text,
 )
-from backend.services import modeling, patients, runs, sessions
+from backend.services import modeling, patients, preparation, runs, sessions
 
 router = APIRouter(prefix="/api/v1/patients", tags=["patients"])
 
@@ -138,10 +138,13 @@ def list_jobs(patient: PatientDep, principal: UserPrincipal, db: DbSession) -> l
 
 @router.post("/{patient_id}/jobs", response_model=JobOut, status_code=201)
 def create_job(body: JobIn, patient: PatientDep, principal: UserPrincipal, db: DbSession) -> Job:
-    """Queue a job (training, tuning) for this patient; a worker runs it."""
+    """Queue a job (training, tuning) for this patient; a worker runs it.
+
+    The same work queued twice is one job (the existing one is answered).
+    """
     assert principal.user is not None
-    job = modeling.create_job(db, kind=body.kind, patient=patient,
+    job = preparation.enqueue(db, kind=body.kind, patient=patient,
                               requested_by_id=principal.user.id, session_id=body.session_id,
-                              params=body.params)
+                              params=body.params.model_dump(exclude_none=True))
     audit_access(db, principal, "create", "job", job.id, patient.id, kind=body.kind)
     return job

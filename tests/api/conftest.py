@@ -79,12 +79,15 @@ def migrated_url(database_url: str) -> str:
 
 
 @pytest.fixture(scope="session")
-def app(migrated_url: str) -> Iterator[FastAPI]:
+def app(migrated_url: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[FastAPI]:
     """The app on the test database (no Redis: in-process live fan-out)."""
-    application = create_app(Settings(DATABASE_URL=migrated_url, SECRET_KEY="test-secret",
-                                      REDIS_URL=None, CELERY_BROKER_URL=None))
-    yield application
-    application.state.engine.dispose()
+    with pytest.MonkeyPatch.context() as env:
+        # queued jobs are sent to the embedded broker's folders: keep them out of the checkout
+        env.setenv("NMES_DATA_DIR", str(tmp_path_factory.mktemp("data")))
+        application = create_app(Settings(DATABASE_URL=migrated_url, SECRET_KEY="test-secret",
+                                          REDIS_URL=None, CELERY_BROKER_URL=None))
+        yield application
+        application.state.engine.dispose()
 
 
 def _truncate(app: FastAPI) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from fastapi.testclient import TestClient
@@ -113,10 +114,21 @@ def test_rho_values_are_checked(world: World) -> None:
     assert r.status_code == 422
 
 
-def test_jobs_queue_and_cancel(world: World) -> None:
-    clin = world.client("clinician")
-    job = post(clin, f"/api/v1/patients/{world.ids['patient']}/jobs", {"kind": "train_model"},
-               201)
+def test_jobs_queue_and_cancel(world: World, recordings_dir: Path) -> None:
+    clin, pid = world.client("clinician"), world.ids["patient"]
+    r = clin.post(f"/api/v1/patients/{pid}/jobs", json={"kind": "train_model"})
+    assert r.status_code == 422 and "no training data yet" in r.json()["detail"]
+    for bad in ({"seed": "x"}, {"config": {"hidden_units": 10**9}}, {"iga": {}},
+                {"run_ids": ["a"]}, {"preset": "forever"}):
+        r = clin.post(f"/api/v1/patients/{pid}/jobs", json={"kind": "train_model",
+                                                            "params": bad})
+        assert r.status_code == 422, (bad, r.text)
+    path = recordings_dir / "P1_s1_sine_iga.csv"
+    post(clin, f"/api/v1/patients/{pid}/import",
+         {"csv": path.read_text(), "name": path.name, "role": "tuned"}, 201)
+    job = post(clin, f"/api/v1/patients/{pid}/jobs", {"kind": "train_model"}, 201)
+    again = post(clin, f"/api/v1/patients/{pid}/jobs", {"kind": "train_model"}, 201)
+    assert again["id"] == job["id"]  # the same work queued twice is one job
     assert job["state"] == "queued" and job["requested_by_id"] == world.ids["clinician"]
     cancelled = post(clin, f"/api/v1/jobs/{job['id']}/cancel")
     assert cancelled["state"] == "cancelled" and cancelled["cancel_requested"] is True

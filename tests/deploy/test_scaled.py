@@ -202,9 +202,6 @@ def test_a_subscriber_on_one_api_process_gets_the_samples_posted_through_the_oth
     np.testing.assert_allclose(received, stored, rtol=0, atol=1e-4)  # float32 in the database
 
 
-@pytest.mark.xfail(strict=True, reason="POST /api/v1/patients/{id}/jobs stores the job row "
-                   "(modeling.create_job) but sends nothing to the broker; it needs "
-                   "backend.services.preparation.enqueue")
 def test_jobs_queued_through_either_api_process_run_on_either_worker(scaled: Scaled) -> None:
     browsers = (scaled.browser(1), scaled.browser(2))
     job_ids = [b.post(f"/api/v1/patients/{scaled.ids['patient']}/jobs",
