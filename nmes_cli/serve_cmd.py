@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +23,9 @@ def register(sub: Any) -> None:
     p.add_argument("--no-migrate", action="store_true",
                    help="do not upgrade the database to the latest schema first")
     p.add_argument("--log-level", default="info")
+    p.add_argument("--no-worker", action="store_true",
+                   help="with the embedded broker (no CELERY_BROKER_URL/REDIS_URL), do not start "
+                        "the worker process that runs the jobs next to the API")
     p.set_defaults(func=run_serve)
     m = sub.add_parser("migrate", help="upgrade (or downgrade) the database schema (Alembic)")
     m.add_argument("revision", nargs="?", default="head", help="target revision (default head)")
@@ -114,9 +118,16 @@ def run_serve(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"nmes serve: {exc}", file=sys.stderr)
         return 2
+    from workers.config import WorkerSettings
+    from workers.embedded import embedded_worker
+
     if not args.no_migrate:
         migrate(settings.database_url)
-    uvicorn.run("backend.app:create_app", factory=True, host=args.host, port=args.port,
-                workers=args.workers, log_level=args.log_level, proxy_headers=False,
-                log_config=log_config())
+    with ExitStack() as stack:
+        # The embedded default has no worker of its own elsewhere: run one beside the API.
+        if WorkerSettings().embedded and not args.no_worker:
+            stack.enter_context(embedded_worker())
+        uvicorn.run("backend.app:create_app", factory=True, host=args.host, port=args.port,
+                    workers=args.workers, log_level=args.log_level, proxy_headers=False,
+                    log_config=log_config())
     return 0
