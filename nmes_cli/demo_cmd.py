@@ -275,8 +275,9 @@ def start_processes(demo: Demo, device_token: str) -> None:
     from backend.services.demo_seed import BRIDGE_PATIENT
     from workers.embedded import worker_command
 
+    # the demo runs (and stops) the worker itself, so that Ctrl-C stops each in order
     demo.spawn("api", _nmes("serve", "--host", demo.host, "--port", str(demo.port),
-                            "--no-migrate", "--log-level", "warning"))
+                            "--no-migrate", "--no-worker", "--log-level", "warning"))
     demo.spawn("worker", worker_command())
     wait_ready(demo)
     demo.spawn("bridge", _nmes("bridge", "--backend", demo.url, "--simulated",

@@ -158,7 +158,7 @@ def test_nmes_serve_writes_json_lines_without_the_search_terms(
                    SECRET_KEY="log-test-secret")
     assert processes.start("migrate", nmes("migrate"), env).wait(timeout=120) == 0
     port = free_port()
-    processes.start("api", nmes("serve", "--no-migrate", "--port", str(port)), env)
+    processes.start("api", nmes("serve", "--no-migrate", "--no-worker", "--port", str(port)), env)
     processes.wait_http("api", f"http://127.0.0.1:{port}/healthz")
     r = httpx.get(f"http://127.0.0.1:{port}/api/v1/patients?q={CODE}", timeout=10)
     assert r.status_code == 401

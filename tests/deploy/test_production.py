@@ -32,7 +32,7 @@ def test_the_api_with_no_migrate_leaves_the_schema_to_nmes_migrate(
     env = base_env(NMES_ENV="production", SECRET_KEY="a-production-secret-for-tests",
                    DATABASE_URL=url, NMES_DATA_DIR=str(tmp_path))
     port = free_port()
-    processes.start("api", nmes("serve", "--no-migrate", "--port", str(port)), env)
+    processes.start("api", nmes("serve", "--no-migrate", "--no-worker", "--port", str(port)), env)
     processes.wait_http("api", f"http://127.0.0.1:{port}/healthz")
     engine = make_engine(url)
     assert inspect(engine).get_table_names() == []  # serving did not create the schema
