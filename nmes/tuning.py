@@ -3,7 +3,8 @@
 The improved genetic algorithm (Arcolezi et al., CoDIT 2019; EAAI 2021) in three stages:
 
 (I) **pre-processing**: a box of gain bounds consistent with RISE's stability conditions
-    (:data:`DEFAULT_BOX`: alpha1 in [0.5, 5], alpha2 in [1, 7], ks in [15, 80], beta in [1, 8]);
+    (:data:`DEFAULT_BOX`: alpha1 in [0.5, 4], alpha2 in [1, 5], ks in [15, 40], beta in [1, 8],
+    narrower than SPEC 5's suggestion :data:`SPEC_BOX` on the in-silico study's evidence);
     every individual ever created stays inside it.
 (II) **fast GA**: a random population of Np; each generation draws 2 parents by binary
     tournament, crosses them over in the middle (genes alpha1, alpha2 | ks, beta), mutates one
@@ -15,6 +16,10 @@ The improved genetic algorithm (Arcolezi et al., CoDIT 2019; EAAI 2021) in three
     best distinct individuals to Ng, so that Ng candidates come out as in the paper), then Ng
     generations of the same operators, where a child replaces the current worst only if it is
     unique and better than it. k restarts of (II) + (III).
+
+The cost (:func:`tuning_cost`) is SPEC 5's J = RMSE + transient RMSE, plus a PW-variation
+term for runs that track, and, for runs the model says never track, a distance to the box's
+centre instead of J (robustness to model error; docs/tuning.md).
 
 Every generation's children are simulated as one batch on the fast path of
 :mod:`nmes.simulation`; the candidates returned are re-simulated on the float64 reference path,
