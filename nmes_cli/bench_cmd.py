@@ -20,6 +20,7 @@ TARGETS: dict[str, str] = {
     "bridge": "nmes_cli.bench_bridge:run",
     "workers": "nmes_cli.bench_workers:run",
     "api": "nmes_cli.bench_api:run",
+    "ui-history": "nmes_cli.bench_ui:run",
     "identification": "nmes_cli.identify_cmd:bench",
 }
 
