@@ -130,7 +130,7 @@ def do_setup_and_motor_point(page: Any, shots: Shots, *, stored_spot: bool) -> N
 
 
 def do_rho_tests(page: Any, shots: Shots) -> None:
-    for n, pw in enumerate((200, 260, 330, 390)):
+    for n, pw in enumerate((160, 220, 280, 340, 390)):  # from below rho_min up
         page.fill("#pw_us", str(pw))
         page.click("#run-rho")
         confirm_run(page)
@@ -167,7 +167,10 @@ def do_identification(page: Any, shots: Shots) -> None:
 def do_tuning(page: Any, shots: Shots, *, expect_prepared: bool) -> None:
     if page.is_visible("#start-tuning"):
         assert not expect_prepared, "the second session should use the prepared gains"
-        page.click("#start-tuning")
+        # storing the identification run queued the training and tuning already: the page
+        # follows that job (button disabled) and reloads when it is done
+        if page.is_enabled("#start-tuning"):
+            page.click("#start-tuning")
         page.wait_for_timeout(1500)
         shots(page, "tuning_progress")
         page.wait_for_selector("#choose-form", timeout=600_000)

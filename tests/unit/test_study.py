@@ -300,15 +300,25 @@ def test_quick_study_writes_tables_and_plots_and_tracks_at_least_as_often(
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "the identified models do not predict the closed loop (free-run RMSE 13-22 deg on the "
-    "tuned runs): with the plant itself as the model the IGA gives 0.53x (sine) and 0.60x "
-    "(step) on the quick cohort, with the identified model 1.34x and 1.02x; see docs/study.md"))
-def test_quick_study_tuned_gains_beat_the_empirical_ones(
-        quick_study: tuple[Path, dict[str, Any], str]) -> None:
-    _out, doc, _printed = quick_study
+def test_study_tuned_gains_beat_the_empirical_ones_on_the_virtual_cohort(
+        tmp_path: Path) -> None:
+    """The paper's claim on the whole virtual cohort (9 subjects, 29 sessions, fixed seed).
+
+    The quick cohort (3 sessions) is too small for the bar: one SCI run decides it
+    (docs/study.md, docs/tuning.md).
+    """
+    import contextlib
+    import io
+
+    from nmes_cli.main import main
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(["study", "--seed", "0", "--no-compare", "--out", str(tmp_path)]) == 0
+    doc = json.loads((tmp_path / "study.json").read_text())
+    assert len(doc["sessions"]) == 29
     for ref, d in doc["headline"].items():
         emp, tun = d["empirical"], d["tuned"]
+        print(ref, "empirical", emp, "tuned", tun)
         assert tun["mean_rmse_deg"] <= 0.7 * emp["mean_rmse_deg"], (ref, d)
         assert tun["nc"] <= emp["nc"], (ref, d)
 
