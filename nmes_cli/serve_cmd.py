@@ -21,7 +21,8 @@ def register(sub: Any) -> None:
     p.add_argument("--workers", type=int, default=1,
                    help="API processes (with several, use PostgreSQL and REDIS_URL)")
     p.add_argument("--no-migrate", action="store_true",
-                   help="do not upgrade the database to the latest schema first")
+                   help="development: do not upgrade the database to the latest schema first "
+                        "(in production the API never migrates: run `nmes migrate`)")
     p.add_argument("--log-level", default="info")
     p.add_argument("--no-worker", action="store_true",
                    help="with the embedded broker (no CELERY_BROKER_URL/REDIS_URL), do not start "
@@ -121,7 +122,9 @@ def run_serve(args: argparse.Namespace) -> int:
     from workers.config import WorkerSettings
     from workers.embedded import embedded_worker
 
-    if not args.no_migrate:
+    # Production schemas change only through an explicit `nmes migrate` (one process, once),
+    # never as a side effect of starting API processes; development migrates for convenience.
+    if settings.env == "development" and not args.no_migrate:
         migrate(settings.database_url)
     with ExitStack() as stack:
         # The embedded default has no worker of its own elsewhere: run one beside the API.
