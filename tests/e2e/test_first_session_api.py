@@ -24,8 +24,10 @@ from tests.browser.stack import PASSWORD, Stack, has_worker_command
 pytestmark = pytest.mark.slow
 RUN_TIMEOUT_S = 120.0
 JOB_TIMEOUT_S = 600.0
-IDENTIFICATION_S = 20.0  # SCI protocol: 40 s; shorter keeps the test short
-CONTROLLED_S = 10.0  # SCI protocol: 30 s; long enough for the step's AvStd (settles in 5 s)
+# the SCI protocol's durations: with 10 s controlled runs the simulated SCI leg never reached
+# the step's tracking band (NC, no metric values to check); ~4 min in all
+IDENTIFICATION_S = 40.0
+CONTROLLED_S = 30.0
 RHO_MAX_STEPS = 8  # bounds the number of 4 s step tests
 FINISHED = ("completed", "stopped")
 CONTROLLED_PLAN = [("sine", "tuned"), ("sine", "empirical"), ("step", "tuned"),
@@ -186,8 +188,14 @@ def test_first_session_of_a_virtual_sci_patient(stack: Stack) -> None:
         m = call(c, "GET", f"/api/v1/runs/{r['id']}/metrics")["metrics"]
         assert m is not None and m["reference"] == r["reference"], m
         assert m["duration_s"] > 0.5 * CONTROLLED_S or r["status"] == "stopped", m
-        assert "rmse_deg" in m and "tec_s" in m, m
-        if r["reference"] == "step":
-            assert "avstd_op_deg" in m, m
+        # NC (never in the band): no TEC and no RMSE; else 0 <= TEC <= run length, RMSE >= 0
+        assert (m["tec_s"] is None) == (m["rmse_deg"] is None), m
+        if m["tec_s"] is not None:
+            assert 0 <= m["tec_s"] <= m["duration_s"] + 1e-6 and m["rmse_deg"] >= 0, m
+        if r["reference"] == "step" and m["tec_s"] is not None:
+            mean_deg, std_deg = m["avstd_op_deg"]
+            assert std_deg >= 0 and -90 <= mean_deg <= 180, m
+        elif r["reference"] == "sine":
+            assert m["avstd_op_deg"] is None, m
         print(f"run {r['id']} {r['reference']}/{r['gains_source']} {r['status']}: "
               f"rmse {m['rmse_deg']} deg, tec {m['tec_s']} s, avstd {m.get('avstd_op_deg')}")
