@@ -147,7 +147,8 @@ def do_rho_tests(page: Any, shots: Shots) -> None:
     assert page.input_value("#rho_min_us"), "no rho_min suggested from the steps"
     if not page.input_value("#rho_max_us"):
         page.fill("#rho_max_us", "390")
-        page.fill("#pw_upper_us", "390")
+        page.press("#rho_max_us", "Tab")  # leaving the field proposes it as the upper bound
+        assert page.input_value("#pw_upper_us") == "390"
     shots(page, "rho_result")
     page.click("#rho-form button[type=submit]")
     page.wait_for_url(re.compile(r".*/(identification|tuning)$"))
