@@ -219,7 +219,8 @@ class RhoTestSequence:
             self._angle.append(angle_deg)
             pw = self._step.tick(local, angle_deg)
             self._sample_step = self.step_index
-            if len(self._t) >= round(self._step.duration_s / self.ts_s):
+            # by time, not by count: a late tick skips samples, the step still ends on time
+            if local + self.ts_s >= self._step.duration_s - 1e-9:
                 self._end_step(t_s + self.ts_s)  # the step's last sample: rest from the next
             return pw
         if self.step_index == 0 or t_s - self._phase_t0 >= self.rest_s - 1e-9:
@@ -237,6 +238,12 @@ class RhoTestSequence:
         self._phase_t0 = t_s
         self._t, self._angle = [], []
         return self.tick(t_s, angle_deg)
+
+    def time_is_up(self, t_s: float) -> None:
+        """The planned time ran out at ``t_s``: a step that lasted its whole length still
+        counts, even when late ticks skipped its last samples."""
+        if self._step is not None and t_s - self._phase_t0 >= self._step.duration_s - 1e-9:
+            self._end_step(t_s)
 
     def _end_step(self, rest_from_s: float) -> None:
         assert self._step is not None

@@ -226,6 +226,8 @@ class Runner:
         latency = None
         if cause in (StopCause.BROWSER_STOP, StopCause.BRIDGE_SHUTDOWN) and self.signal.received_at:
             latency = time.monotonic() - self.signal.received_at
+        if cause is None and isinstance(program, RhoTestSequence) and not program.done:
+            program.time_is_up(n * ts)
         if cause is None and not (is_done() or not isinstance(program, RhoTestSequence)):
             cause, t = StopCause.DURATION_LIMIT, n * ts  # the rho search did not fit the plan
         timing = TimingStats.from_samples(compute_s, late_s, missed_total)

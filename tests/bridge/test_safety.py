@@ -227,6 +227,18 @@ def test_rho_search_is_cut_at_the_planned_duration(rig: Rig) -> None:
     assert outcome.rho_result["advise_raise_current"] is False
 
 
+def test_a_rho_step_with_late_ticks_still_ends_on_time(rig: Rig) -> None:
+    # reads of 45 ms from 1 s on make the 20 ms loop skip samples: the step ends by its clock
+    rig.goniometer = SlowGoniometer(rig.sim, rig.clock, 1.0, 0.045)
+    plan = controlled_plan(kind="rho_test", mode="single", pw_us=200.0, reference=None,
+                           gains=None, pw0_us=None, ts_s=0.02, duration_s=4.0,
+                           pw_upper_us=400.0)
+    outcome, _ = rig.run(plan, config=SafetyConfig(link_lost_s=None, max_missed_deadlines=10**6))
+    assert outcome.timing.missed_deadlines > 0 and outcome.n_samples < 200
+    assert (outcome.status, outcome.stop_cause, outcome.stop_t_s) == ("completed", None, None)
+    assert outcome.rho_result is not None and len(outcome.rho_result["steps"]) == 1
+
+
 def test_tracking_lost_ends_the_run_after_5_s(rig: Rig) -> None:
     # from t = 4 s at the latest (the sensor then reads 40 deg low, the bound keeps the leg
     # below ~40 deg) the error stays outside the band; the run must end exactly where the
