@@ -222,30 +222,31 @@ def run_view(run: Run) -> dict[str, Any]:
             "ended_at": run.finished_at.isoformat() if run.finished_at else None}
 
 
-def rho_points(db: Session, run_list: Sequence[Run]) -> list[dict[str, float]]:
+def rho_points(db: Session, run_list: Sequence[Run]) -> list[dict[str, Any]]:
     """(PW, angle reached) of every finished rho step of a session.
 
     Steps reported by the bridge are used as they are; a single step without a report gives
     the median angle of its last second.
     """
-    points: list[dict[str, float]] = []
+    points: list[dict[str, Any]] = []
     for run in run_list:
         if run.kind != "rho_test" or run.status not in FINISHED:
             continue
         steps = (run.rho_result or {}).get("steps") or []
+        about = {"run_id": run.id, "mode": run.mode or "", "status": run.status}
         if steps:
-            points += [{"pw_us": float(s["pw_us"]), "angle_deg": float(s["angle_deg"]),
-                        "run_id": run.id} for s in steps]
+            points += [{"pw_us": float(s["pw_us"]), "angle_deg": float(s["angle_deg"]), **about}
+                       for s in steps]
         elif run.mode == "single" and run.pw_us is not None and run.n_samples:
             cols = store.load_columns(db, run_id=run.id, columns=["t_s", "angle_deg"])
             t, angle = cols["t_s"], cols["angle_deg"]
             tail = angle[t >= t[-1] - 1.0]
-            points.append({"pw_us": float(run.pw_us), "run_id": run.id,
+            points.append({"pw_us": float(run.pw_us), **about,
                            "angle_deg": float(sorted(tail)[len(tail) // 2])})
     return points
 
 
-def suggest_rho(points: Sequence[dict[str, float]], run_list: Sequence[Run],
+def suggest_rho(points: Sequence[dict[str, Any]], run_list: Sequence[Run],
                 theta_min_deg: float, theta_max_deg: float) -> dict[str, float | None]:
     """rho_min / rho_max: the automatic search's result, else interpolated from the points."""
     for run in reversed(run_list):
