@@ -317,7 +317,12 @@ def test_two_sessions_and_admin_history(stack: Stack, browser: Any) -> None:
     assert rows.count() == 2
     for table in ("#table-sine", "#table-step"):
         text = admin.inner_text(table)
-        assert "Mean (std)" in text and "—" not in admin.inner_text(f"{table} tbody")
+        assert "Mean (std)" in text
+        rows_text = [r.split("\t") for r in admin.inner_text(f"{table} tbody").splitlines()]
+        sessions = {r[0]: r for r in rows_text if r[0].startswith("S")}
+        assert set(sessions) == {"S1", "S2"}, rows_text
+        for cells in sessions.values():  # both gain sets ran: an RMSE or NC, never missing
+            assert "—" not in (cells[1], cells[4]), rows_text
     assert admin.locator("#table-models tbody tr").count() >= 2
     shots(admin, "admin_history_top", full_page=False)
     admin.locator(".plot.lazy").last.scroll_into_view_if_needed()

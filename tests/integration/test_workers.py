@@ -133,7 +133,9 @@ def _cancel_all(db: object, patient_id: int) -> None:
 
 def test_worker_killed_during_training_the_job_completes_once(stack: Stack) -> None:
     patient_id, _ = _patient_with_one_session(stack)
-    slow = {**seeding_config(), "max_epochs": 40}
+    # big enough that the training lasts well beyond a few progress reports (a small network
+    # can finish between two polls on a fast or a loaded machine)
+    slow = {**seeding_config(), "hidden_units": 250, "max_epochs": 60}
     with stack.factory() as db:
         patient = db.get(Patient, patient_id)
         assert patient is not None
