@@ -321,8 +321,10 @@ def test_two_sessions_and_admin_history(stack: Stack, browser: Any) -> None:
         rows_text = [r.split("\t") for r in admin.inner_text(f"{table} tbody").splitlines()]
         sessions = {r[0]: r for r in rows_text if r[0].startswith("S")}
         assert set(sessions) == {"S1", "S2"}, rows_text
-        for cells in sessions.values():  # both gain sets ran: an RMSE or NC, never missing
-            assert "—" not in (cells[1], cells[4]), rows_text
+        # both gain sets ran: numbers or NC everywhere; only AvStd OP (step) of an NC run is "—"
+        allowed = {3, 6} if table == "#table-step" else set()
+        for cells in sessions.values():
+            assert {i for i, c in enumerate(cells) if c.strip() == "—"} <= allowed, rows_text
     assert admin.locator("#table-models tbody tr").count() >= 2
     shots(admin, "admin_history_top", full_page=False)
     admin.locator(".plot.lazy").last.scroll_into_view_if_needed()
