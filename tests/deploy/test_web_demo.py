@@ -41,6 +41,27 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()[:160]
+    except OSError:
+        return "(gone)"
+
+
+def _still_alive(pids: list[int], grace_s: float = 10.0) -> dict[int, str]:
+    """The processes of ``pids`` alive after ``grace_s``, with their command lines.
+
+    The grace covers helpers that end on their own once the demo has gone, such as
+    multiprocessing's resource tracker (it exits when its pipe from the parent closes).
+    """
+    deadline = time.monotonic() + grace_s
+    while True:
+        alive = {pid: _cmdline(pid) for pid in pids if _alive(pid)}
+        if not alive or time.monotonic() > deadline:
+            return alive
+        time.sleep(0.2)
+
+
 def _ignore_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
@@ -125,7 +146,7 @@ def test_demo_serves_the_seeded_clinic_and_ctrl_c_stops_everything(tmp_path: Pat
         code, children = _interrupt(proc)
     assert code == 0, (tmp_path / "demo-1.log").read_text()
     assert len(children) >= 3, children  # API, worker, bridge
-    assert not [c for c in children if _alive(c)]
+    assert not _still_alive(children)
     assert "stopped: api (exit 0), worker (exit 0), bridge (exit 0)" in \
         (tmp_path / "demo-1.log").read_text()
 
