@@ -42,14 +42,18 @@ def register(sub: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the bridge until Ctrl-C (stimulation stops within one tick, uploads drain)."""
+    from backend.logs import configure
     from bridge.clock import MonotonicClock
     from bridge.drivers import SimulatedDevice
     from bridge.realtime import set_realtime
     from bridge.safety import SafetyConfig
     from bridge.service import Bridge, BridgeConfig
 
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        configure(level="DEBUG" if args.verbose else None)
+    except ValueError as exc:  # NMES_LOG_FORMAT or NMES_LOG_LEVEL misspelt
+        print(f"nmes bridge: {exc}", file=sys.stderr)
+        return 2
     if not args.token:
         print("nmes bridge: --token (or $NMES_DEVICE_TOKEN) is required", file=sys.stderr)
         return 2

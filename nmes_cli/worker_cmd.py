@@ -9,6 +9,7 @@ these as you like, on any machines.
 from __future__ import annotations
 
 import argparse
+import sys
 from typing import Any
 
 
@@ -52,9 +53,17 @@ def worker_argv(args: argparse.Namespace, queue: str) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     """Start the worker; returns when it shuts down (SIGTERM: after the running job)."""
+    from backend.logs import configure
     from workers.app import app, settings
 
-    s = settings()
+    try:
+        s = settings()
+        # Celery leaves the root logger alone (worker_hijack_root_logger is off): the same
+        # scrubbed, structured handler as the API's then formats Celery's lines and ours.
+        configure(level=args.loglevel)
+    except ValueError as exc:  # settings refused, e.g. the default secret in production
+        print(f"nmes worker: {exc}", file=sys.stderr)
+        return 2
     print(describe(s), flush=True)
     app.worker_main(worker_argv(args, s.queue))
     return 0

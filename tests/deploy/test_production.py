@@ -21,8 +21,9 @@ def test_production_refuses_to_start_with_the_default_secret(command: list[str],
                    NMES_DATA_DIR=str(tmp_path))
     result = subprocess.run(nmes(*command), cwd=REPO_ROOT, env=env, capture_output=True,
                             text=True, timeout=120, stdin=subprocess.DEVNULL)
-    assert result.returncode != 0
-    assert "refuses the default SECRET_KEY" in result.stderr + result.stdout
+    assert result.returncode == 2, result.stderr  # a clear refusal, not a crash
+    assert "refuses the default SECRET_KEY" in result.stderr
+    assert "Traceback" not in result.stderr
     assert not (tmp_path / "x.sqlite3").exists()  # nothing was created or migrated
 
 
