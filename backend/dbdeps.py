@@ -8,18 +8,13 @@ from typing import Annotated
 from fastapi import Depends, Request
 from sqlalchemy.orm import Session
 
+from backend.db import session_scope
+
 
 def get_db(request: Request) -> Iterator[Session]:
     """A session per request, committed when the route returns (before the answer is sent)."""
-    db: Session = request.app.state.sessionmaker()
-    try:
+    with session_scope(request.app.state.sessionmaker) as db:
         yield db
-        db.commit()
-    except BaseException:
-        db.rollback()
-        raise
-    finally:
-        db.close()
 
 
 DbSession = Annotated[Session, Depends(get_db, scope="function")]
