@@ -16,7 +16,6 @@ current-only comparison. The sessions are dated in the past, at least two days a
 from __future__ import annotations
 
 import datetime as dt
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -35,7 +34,7 @@ from backend.models import (
     TherapySession,
     TuningResult,
 )
-from backend.services import accounts, modeling, runs, sessions
+from backend.services import accounts, modeling, preparation, runs, sessions
 from backend.services import patients as patient_service
 from backend.services import recording_store as store
 from nmes.control import STIMULATOR_PW_LIMIT_US
@@ -51,8 +50,6 @@ ADMIN_USERNAME, ADMIN_PASSWORD = "admin", "demo-admin-password"
 CLINICIAN_USERNAME, CLINICIAN_PASSWORD = "clinician", "demo-clinician-password"
 DEVICE_NAME = "Chair 1 (simulated)"
 SEED_ACTOR = audit.Actor(kind="system", id=None, name="demo seed")
-TRAJECTORY_DT_S = 0.05
-"""Candidate responses are stored at this step, as the workers store them."""
 REST_AFTER_RHO_STEP_S = 60.0
 REST_AFTER_RUN_S = 180.0
 SESSION_START = dt.time(9, 0, tzinfo=dt.UTC)
@@ -344,53 +341,20 @@ def store_model(db: Session, *, patient_id: int, trained: TrainedModel, run_ids:
                     "holdout": "the session's tuned-gain runs (recorded after training)"})
     mv = modeling.create_model_version(
         db, patient_id=patient_id, weights=trained.to_bytes(), run_ids=run_ids,
-        metrics=_json_safe(metrics), ts_s=cfg.ts_s,
+        metrics=preparation.json_safe(metrics), ts_s=cfg.ts_s,
         architecture=(f"NARX MLP m={cfg.pw_lags} n={cfg.angle_lags}, {cfg.hidden_units} tanh "
                       f"({cfg.name}, {cfg.objective})"))
     mv.created_at = created_at
     return mv
 
 
-def tuning_json(result: IgaResult, *, trajectory_dt_s: float = TRAJECTORY_DT_S
-                ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """(candidates, settings) of an IGA result as the platform stores them: every
-    candidate's gains and costs, decimated simulated responses where the result kept them."""
-    step = max(1, round(trajectory_dt_s / float(result.t_s[1] - result.t_s[0])))
-    candidates = []
-    for c in result.candidates:
-        d = c.to_dict()
-        if c.angle_deg.size:
-            d["response"] = {"angle_deg": _rounded(c.angle_deg[::step]),
-                             "pw_us": _rounded(c.pw_us[::step])}
-        candidates.append(d)
-    settings = {k: v for k, v in result.to_dict().items() if k != "candidates"}
-    settings.update({"t_s": _rounded(result.t_s[::step]),
-                     "ref_deg": _rounded(result.ref_deg[::step]),
-                     "trajectory_dt_s": step * float(result.t_s[1] - result.t_s[0])})
-    return candidates, _json_safe(settings)
-
-
 def store_tuning(db: Session, *, session: TherapySession, reference: str, result: IgaResult,
                  model_version_id: int, clinician_id: int, at: dt.datetime) -> TuningResult:
     """The IGA's ranked candidates; the clinician took the top-ranked one (as in the study)."""
-    candidates, settings = tuning_json(result)
+    candidates, settings = preparation.tuning_json(result)
     tr = modeling.create_tuning_result(db, session=session, reference=reference,
                                        candidates=candidates, settings=settings,
                                        model_version_id=model_version_id)
     modeling.choose_gains(db, tuning=tr, user_id=clinician_id, candidate_index=0)
     tr.created_at, tr.chosen_at = at, at + dt.timedelta(seconds=30)
     return tr
-
-
-def _rounded(values: Any, digits: int = 3) -> list[float | None]:
-    return [round(float(v), digits) if math.isfinite(v) else None for v in values.tolist()]
-
-
-def _json_safe(value: Any) -> Any:
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
-    return value

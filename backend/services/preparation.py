@@ -59,6 +59,7 @@ from nmes.recordings import Recording
 
 if TYPE_CHECKING:  # torch is imported by the functions that train, not by the API
     from nmes.identification import IdentificationConfig, TrainedModel
+    from nmes.tuning import TuningResult as IgaResult
 
 T = TypeVar("T")
 ProgressFn = Callable[[int, float], None]
@@ -332,7 +333,7 @@ def model_metrics(trained: TrainedModel, data_run_ids: Sequence[int]) -> dict[st
     metrics.update({"config": trained.config.name, "seed": trained.seed,
                     "train_s": trained.train_s, "n_runs": len(data_run_ids),
                     "holdout": f"newest {HOLDOUT_FRACTION:.0%} of the samples (chronological)"})
-    return _json_safe(metrics)
+    return json_safe(metrics)
 
 
 def store_model(db: Session, *, patient_id: int, trained: TrainedModel, run_ids: Sequence[int],
@@ -391,18 +392,39 @@ def tune_model(weights: bytes, *, reference: str, condition: str, pw0_us: float,
     model = TrainedModel.from_bytes(weights)
     result = tune_iga(model.narx, reference, condition, pw0_us=pw0_us, pw_upper_us=pw_upper_us,
                       preset=preset, seed=seed, progress=progress)
-    step = max(1, round(TRAJECTORY_DT_S / float(result.t_s[1] - result.t_s[0])))
+    candidates, settings = tuning_json(result)
+    return TuningOutcome(candidates=candidates, settings=settings)
+
+
+def tuning_json(result: IgaResult, *, trajectory_dt_s: float = TRAJECTORY_DT_S
+                ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """(candidates, settings) of a tuning result as the platform stores them.
+
+    Parameters
+    ----------
+    result : the tuner's ranked candidates (:class:`nmes.tuning.TuningResult`).
+    trajectory_dt_s : the step the simulated responses are decimated to.
+
+    Returns
+    -------
+    Every candidate's gains and costs, with its decimated simulated response where the result
+    kept one (a candidate whose response was dropped has no ``response`` key), and the
+    settings with the decimated time and reference; NaN and infinities are None.
+    """
+    ts_s = float(result.t_s[1] - result.t_s[0])
+    step = max(1, round(trajectory_dt_s / ts_s))
     candidates = []
     for c in result.candidates:
         d = c.to_dict()
-        d["response"] = {"angle_deg": _rounded(c.angle_deg[::step]),
-                         "pw_us": _rounded(c.pw_us[::step])}
+        if c.angle_deg.size:
+            d["response"] = {"angle_deg": _rounded(c.angle_deg[::step]),
+                             "pw_us": _rounded(c.pw_us[::step])}
         candidates.append(d)
     settings = {k: v for k, v in result.to_dict().items() if k != "candidates"}
     settings.update({"t_s": _rounded(result.t_s[::step]),
                      "ref_deg": _rounded(result.ref_deg[::step]),
-                     "trajectory_dt_s": step * float(result.t_s[1] - result.t_s[0])})
-    return TuningOutcome(candidates=candidates, settings=_json_safe(settings))
+                     "trajectory_dt_s": step * ts_s})
+    return candidates, json_safe(settings)
 
 
 def store_tuning(db: Session, *, patient_id: int, session_id: int | None, target: str,
@@ -724,12 +746,12 @@ def _rounded(values: np.ndarray, digits: int = 3) -> list[float | None]:
     return [round(float(v), digits) if math.isfinite(v) else None for v in values.tolist()]
 
 
-def _json_safe(value: Any) -> Any:
-    """Replace NaN and infinities (not JSON) by None, recursively."""
+def json_safe(value: Any) -> Any:
+    """``value`` with NaN and infinities (not JSON) replaced by None, recursively."""
     if isinstance(value, float):
         return value if math.isfinite(value) else None
     if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
+        return {k: json_safe(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
+        return [json_safe(v) for v in value]
     return value
