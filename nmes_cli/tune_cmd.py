@@ -7,6 +7,9 @@ import json
 import sys
 from typing import Any
 
+BOXES = ("default", "spec")
+"""Names of the gain boxes ``--box`` offers (nmes.tuning.DEFAULT_BOX and SPEC_BOX)."""
+
 
 def register(sub: Any) -> None:
     """Add the ``tune`` subcommand."""
@@ -25,6 +28,12 @@ def register(sub: Any) -> None:
     p.add_argument("--optimizer", default="iga", choices=["iga", "cmaes", "random"])
     p.add_argument("--budget", type=int, default=None,
                    help="closed-loop simulations for cmaes/random (default: the IGA's)")
+    p.add_argument("--box", default="default", choices=sorted(BOXES),
+                   help="bounds of the gains: default (alpha1 <= 4, alpha2 <= 5, ks <= 40) or "
+                        "spec (SPEC 5's wider box; docs/tuning.md says why default is narrower)")
+    p.add_argument("--pw-variation-weight", type=float, default=None, metavar="DEG",
+                   help="weight of the cost's PW-variation term (default: the tuner's; "
+                        "0 = SPEC 5's J alone)")
     p.add_argument("--trajectories", action="store_true",
                    help="include t_s, ref_deg and each candidate's angle_deg and pw_us")
     p.set_defaults(func=run)
@@ -33,7 +42,7 @@ def register(sub: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     """Tune and print the result as one JSON object on stdout."""
     from nmes.identification import TrainedModel
-    from nmes.tuning import OPTIMIZERS
+    from nmes.tuning import DEFAULT_BOX, OPTIMIZERS, SPEC_BOX
 
     try:
         with open(args.model, "rb") as fh:
@@ -42,7 +51,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"nmes tune: cannot read the model {args.model!r}: {exc}", file=sys.stderr)
         return 2
     kwargs: dict[str, Any] = {"pw0_us": args.rho_min, "pw_upper_us": args.pw_upper,
-                              "preset": args.preset, "seed": args.seed}
+                              "preset": args.preset, "seed": args.seed,
+                              "box": {"default": DEFAULT_BOX, "spec": SPEC_BOX}[args.box]}
+    if args.pw_variation_weight is not None:
+        if args.pw_variation_weight < 0:
+            print("nmes tune: --pw-variation-weight must be >= 0", file=sys.stderr)
+            return 2
+        kwargs["pw_variation_weight"] = args.pw_variation_weight
     if args.optimizer != "iga":
         kwargs["budget"] = args.budget
     elif args.budget is not None:

@@ -329,6 +329,26 @@ def test_cli_cmaes_and_errors(tmp_path: Path, model: NarxMlp,
     assert "pw0_us" in capsys.readouterr().err
 
 
+def test_cli_box_and_pw_variation_weight(tmp_path: Path, model: NarxMlp,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    from nmes.tuning import DEFAULT_BOX, SPEC_BOX
+
+    path = _model_file(tmp_path, model)
+    args = ["tune", str(path), "--reference", "sine", "--rho-min", "120", "--pw-upper", "300",
+            "--seed", "2"]
+    assert main([*args, "--box", "spec", "--pw-variation-weight", "0"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    api = tune_iga(model, "sine", seed=2, box=SPEC_BOX, pw_variation_weight=0.0, **PW)
+    assert [c["gains"] for c in out["candidates"]] == \
+        [c["gains"] for c in api.to_dict()["candidates"]]
+    # the SPEC box reaches where the default box cannot
+    default = tune_iga(model, "sine", seed=2, box=DEFAULT_BOX, **PW)
+    assert [c["gains"] for c in out["candidates"]] != \
+        [c["gains"] for c in default.to_dict()["candidates"]]
+    assert main([*args, "--pw-variation-weight", "-1"]) == 2
+    assert "--pw-variation-weight must be >= 0" in capsys.readouterr().err
+
+
 def test_pw_variation_per_s() -> None:
     t = np.arange(101) * 0.01  # 1 s
     flat = np.full(101, 150.0)
