@@ -663,11 +663,15 @@ def _finalise(optimizer: str, objective: Objective, genes: FloatArray, fast_cost
 
 # --- baselines on the same budget ------------------------------------------------------------
 
-def _budget(budget: int | None, preset: str | IgaSettings) -> int:
-    n = preset_settings(preset).evaluation_budget if budget is None else int(budget)
+def _budget(budget: int | None, n_candidates: int | None,
+            preset: str | IgaSettings) -> tuple[int, int]:
+    """(evaluations, candidates kept) of a baseline: by default those of the IGA's ``preset``
+    (its evaluation count and its Ng), so that the comparison is on the same budget."""
+    settings = preset_settings(preset)
+    n = settings.evaluation_budget if budget is None else int(budget)
     if n < 1:
         raise ValueError(f"the evaluation budget must be >= 1, got {n}")
-    return n
+    return n, settings.generations if n_candidates is None else n_candidates
 
 
 def tune_cmaes(
@@ -687,8 +691,7 @@ def tune_cmaes(
     """
     from cmaes import CMA
 
-    settings = preset_settings(preset)
-    n_eval = _budget(budget, preset)
+    n_eval, keep = _budget(budget, n_candidates, preset)
     start = time.perf_counter()
     objective = Objective(model, reference, condition, pw0_us=pw0_us, pw_upper_us=pw_upper_us,
                           ts_s=ts_s, tau_s=tau_s, duration_s=duration_s,
@@ -706,7 +709,6 @@ def tune_cmaes(
         if n == opt.population_size:
             opt.tell(list(zip(xs, costs, strict=True)))
         gens.done(float(np.min(np.concatenate(seen_c))))
-    keep = settings.generations if n_candidates is None else n_candidates
     genes, costs = unique_rows(np.vstack(seen_g), np.concatenate(seen_c), box)
     meta = {"budget": n_eval, "population": opt.population_size, "sigma0": 0.25}
     return _finalise("cmaes", objective, genes[:keep], costs[:keep], seed, box, meta, start)
@@ -720,15 +722,13 @@ def tune_random(
     n_candidates: int | None = None, pw_variation_weight: float = PW_VARIATION_WEIGHT_DEG,
 ) -> TuningResult:
     """Baseline: ``budget`` gain sets drawn uniformly in the box, the best returned."""
-    settings = preset_settings(preset)
-    n_eval = _budget(budget, preset)
+    n_eval, keep = _budget(budget, n_candidates, preset)
     start = time.perf_counter()
     objective = Objective(model, reference, condition, pw0_us=pw0_us, pw_upper_us=pw_upper_us,
                           ts_s=ts_s, tau_s=tau_s, duration_s=duration_s,
                           pw_variation_weight=pw_variation_weight, box=box)
     genes = box.sample(np.random.default_rng(seed), n_eval)
     genes, costs = unique_rows(genes, objective(genes), box)
-    keep = settings.generations if n_candidates is None else n_candidates
     return _finalise("random", objective, genes[:keep], costs[:keep], seed, box,
                      {"budget": n_eval}, start)
 
