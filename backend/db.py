@@ -5,11 +5,15 @@ from __future__ import annotations
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
+
+from backend.errors import NotFoundError
+
+T = TypeVar("T")
 
 
 def normalise_url(url: str) -> str:
@@ -67,3 +71,17 @@ def session_scope(factory: sessionmaker[Session]) -> Iterator[Session]:
         raise
     finally:
         db.close()
+
+
+def get_or_404(db: Session, model: type[T], ident: int, what: str) -> T:
+    """The row of ``model`` with primary key ``ident``.
+
+    Raises
+    ------
+    NotFoundError
+        "``what`` ``ident`` does not exist" (a 404) if there is no such row.
+    """
+    row = db.get(model, ident)
+    if row is None:
+        raise NotFoundError(f"{what} {ident} does not exist")
+    return row

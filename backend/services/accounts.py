@@ -12,10 +12,10 @@ from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
 from backend.auth import DEVICE_TOKEN_PREFIX, new_token, token_digest
+from backend.db import get_or_404
 from backend.errors import (
     ConflictError,
     InvalidError,
-    NotFoundError,
     ThrottledError,
     UnauthenticatedError,
 )
@@ -48,10 +48,7 @@ def create_clinic(db: Session, *, name: str) -> Clinic:
 
 def get_clinic(db: Session, *, clinic_id: int) -> Clinic:
     """The clinic or 404."""
-    clinic = db.get(Clinic, clinic_id)
-    if clinic is None:
-        raise NotFoundError(f"clinic {clinic_id} does not exist")
-    return clinic
+    return get_or_404(db, Clinic, clinic_id, "clinic")
 
 
 def create_user(
@@ -77,9 +74,7 @@ def update_user(
     is_active: bool | None = None, full_name: str | None = None,
 ) -> User:
     """Change a user's password, role, active flag or name; deactivation ends their sessions."""
-    user = db.get(User, user_id)
-    if user is None:
-        raise NotFoundError(f"user {user_id} does not exist")
+    user = get_or_404(db, User, user_id, "user")
     if role is not None:
         if role not in ROLES:
             raise InvalidError(f"role must be one of {', '.join(ROLES)}, got {role!r}")
@@ -164,10 +159,7 @@ def create_device(db: Session, *, name: str, clinic_id: int) -> tuple[Device, st
 
 def get_device(db: Session, *, device_id: int) -> Device:
     """The device or 404."""
-    device = db.get(Device, device_id)
-    if device is None:
-        raise NotFoundError(f"device {device_id} does not exist")
-    return device
+    return get_or_404(db, Device, device_id, "device")
 
 
 def revoke_device(db: Session, *, device_id: int) -> Device:

@@ -9,7 +9,8 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from backend.errors import ConflictError, InvalidError, NotFoundError
+from backend.db import get_or_404
+from backend.errors import ConflictError, InvalidError
 from backend.models import (
     Job,
     ModelTrainingRun,
@@ -51,10 +52,7 @@ def create_model_version(
 
 def get_model_version(db: Session, *, model_id: int) -> ModelVersion:
     """The model version or 404."""
-    mv = db.get(ModelVersion, model_id)
-    if mv is None:
-        raise NotFoundError(f"model {model_id} does not exist")
-    return mv
+    return get_or_404(db, ModelVersion, model_id, "model")
 
 
 def model_lineage(db: Session, *, model_id: int) -> list[int]:
@@ -103,10 +101,7 @@ def create_tuning_result(
 
 def get_tuning_result(db: Session, *, tuning_id: int) -> TuningResult:
     """The tuning result or 404."""
-    tr = db.get(TuningResult, tuning_id)
-    if tr is None:
-        raise NotFoundError(f"tuning result {tuning_id} does not exist")
-    return tr
+    return get_or_404(db, TuningResult, tuning_id, "tuning result")
 
 
 def list_tuning_results(db: Session, *, session_id: int) -> list[TuningResult]:
@@ -152,10 +147,7 @@ def create_job(
 
 def get_job(db: Session, *, job_id: int) -> Job:
     """The job or 404."""
-    job = db.get(Job, job_id)
-    if job is None:
-        raise NotFoundError(f"job {job_id} does not exist")
-    return job
+    return get_or_404(db, Job, job_id, "job")
 
 
 def list_jobs(db: Session, *, patient_id: int) -> list[Job]:

@@ -7,7 +7,8 @@ from typing import Any
 from sqlalchemy import exists, func, select
 from sqlalchemy.orm import Session
 
-from backend.errors import ConflictError, NotFoundError
+from backend.db import get_or_404
+from backend.errors import ConflictError
 from backend.models import Patient, Run, TherapySession
 from backend.services.accounts import get_clinic
 
@@ -35,10 +36,7 @@ def _check_code_free(db: Session, *, clinic_id: int, code: str, except_id: int =
 
 def get_patient(db: Session, *, patient_id: int) -> Patient:
     """The patient or 404."""
-    patient = db.get(Patient, patient_id)
-    if patient is None:
-        raise NotFoundError(f"patient {patient_id} does not exist")
-    return patient
+    return get_or_404(db, Patient, patient_id, "patient")
 
 
 def update_patient(db: Session, *, patient: Patient, fields: dict[str, Any]) -> Patient:

@@ -42,7 +42,8 @@ from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
 from backend import audit
-from backend.errors import InvalidError, NotFoundError
+from backend.db import get_or_404
+from backend.errors import InvalidError
 from backend.models import (
     Job,
     ModelVersion,
@@ -491,7 +492,7 @@ def tune_session_gains(db: Session, *, session_id: int, reference: str,
                        model_version_id: int | None = None, preset: str | None = None,
                        seed: int = 0) -> TuningResult:
     """Tune and store the gains of one reference of a session, in ``db``'s transaction."""
-    session = _session(db, session_id)
+    session = get_or_404(db, TherapySession, session_id, "session")
     params = _tuning_params(db, session=session, params={
         "references": [reference], "model_version_id": model_version_id, "preset": preset,
         "seed": seed}, target="current")
@@ -503,7 +504,7 @@ def tune_session_gains(db: Session, *, session_id: int, reference: str,
 def prepare_session(db: Session, *, session_id: int, target: str | None = None,
                     config: str | IdentificationConfig | None = None) -> dict[str, Any]:
     """Train on all past data and tune both references, in ``db``'s transaction."""
-    session = _session(db, session_id)
+    session = get_or_404(db, TherapySession, session_id, "session")
     params = _prepare_params(db, session=session, params={
         "target": target, "config": _config_dict(config)})
     return run_job(InlineRunner(db), JobSpec(None, "prepare_next_session", session.patient_id,
@@ -729,13 +730,6 @@ def _prepare_params(db: Session, *, session: TherapySession,
                  "condition": session.patient.condition,
                  "pw0_us": rho[0] if rho else None, "pw_upper_us": rho[1] if rho else None})
     return full
-
-
-def _session(db: Session, session_id: int) -> TherapySession:
-    s = db.get(TherapySession, session_id)
-    if s is None:
-        raise NotFoundError(f"session {session_id} does not exist")
-    return s
 
 
 def _actor(name: str) -> audit.Actor:

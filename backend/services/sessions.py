@@ -13,7 +13,8 @@ from typing import Any
 from sqlalchemy import exists, func, select
 from sqlalchemy.orm import Session
 
-from backend.errors import ConflictError, InvalidError, NotFoundError
+from backend.db import get_or_404
+from backend.errors import ConflictError, InvalidError
 from backend.models import Device, Patient, Run, TherapySession, TuningResult, utcnow
 from backend.services import preparation
 from nmes.control import STIMULATOR_PW_LIMIT_US
@@ -52,10 +53,7 @@ def require_state(session: TherapySession, state: str) -> None:
 
 def get_session(db: Session, *, session_id: int) -> TherapySession:
     """The session or 404."""
-    session = db.get(TherapySession, session_id)
-    if session is None:
-        raise NotFoundError(f"session {session_id} does not exist")
-    return session
+    return get_or_404(db, TherapySession, session_id, "session")
 
 
 def list_sessions(db: Session, *, patient_id: int) -> list[TherapySession]:
