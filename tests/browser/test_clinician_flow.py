@@ -199,7 +199,7 @@ def do_controlled(page: Any, shots: Shots) -> None:
             wait_run_end(page)
             assert page.is_visible("#rest-timer.active")  # rest starts after each run
             shots(page, f"controlled_{ref}_{src}_metrics")
-    page.on("dialog", lambda d: d.accept())
+    page.once("dialog", lambda d: d.accept())
     page.click("#close-session")
     page.wait_for_url(re.compile(r".*/summary$"))
     shots(page, "session_closed")
@@ -283,9 +283,24 @@ def test_stop_button_ends_a_controlled_run_within_200_ms(stack: Stack, browser: 
     print(f"screenshots: {shots.dir}")
 
 
+def check_lazy_run_plots(page: Any) -> None:
+    """Scroll through the runs as a reader would: each plot draws when it comes into view.
+
+    Jumping straight to the last run would skip the others (they draw only when seen), so
+    each one is brought into view in turn and must draw; a load error fails the test.
+    """
+    plots = page.locator(".plot.lazy")
+    assert plots.count() > 0
+    for i in range(plots.count()):
+        plot = plots.nth(i)
+        plot.scroll_into_view_if_needed()
+        handle = plot.element_handle()
+        page.wait_for_function("e => e.dataset.plotted || e.textContent", arg=handle,
+                               timeout=30_000)
+        assert plot.get_attribute("data-plotted") == "1", plot.inner_text()
+
+
 @pytest.mark.skipif(not has_worker_command(), reason="needs `nmes worker` (workers/)")
-@pytest.mark.xfail(strict=False, reason="both sessions complete; the wait for the admin "
-                   "history's lazy plots timed out (60 s) in the final CI run")
 def test_two_sessions_and_admin_history(stack: Stack, browser: Any) -> None:
     shots = Shots("two_sessions")
     page = new_page(browser)
@@ -329,9 +344,7 @@ def test_two_sessions_and_admin_history(stack: Stack, browser: Any) -> None:
             assert {i for i, c in enumerate(cells) if c.strip() == "—"} <= allowed, rows_text
     assert admin.locator("#table-models tbody tr").count() >= 2
     shots(admin, "admin_history_top", full_page=False)
-    admin.locator(".plot.lazy").last.scroll_into_view_if_needed()
-    admin.wait_for_function("[...document.querySelectorAll('.plot.lazy')]"
-                            ".every(e => e.dataset.plotted || e.textContent)", timeout=60_000)
+    check_lazy_run_plots(admin)
     assert admin.locator("text=model (simulated)").count() > 0
     shots(admin, "admin_history_full")
     tablet = new_page(browser, width=800, height=1180)
