@@ -3,14 +3,26 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+from tests.support import PG_ENV, REPO_ROOT
+
 SHARED_DIR = REPO_ROOT.parent / "shared"
 RECORDINGS_DIR = SHARED_DIR / "data" / "eaai2021-recordings"
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Skip the tests marked ``postgres`` (in every tier) without the env variable."""
+    if os.environ.get(PG_ENV):
+        return
+    skip = pytest.mark.skip(reason=f"needs PostgreSQL ({PG_ENV})")
+    for item in items:
+        if "postgres" in item.keywords:
+            item.add_marker(skip)
 
 
 @pytest.fixture(scope="session")

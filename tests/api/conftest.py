@@ -9,66 +9,31 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import pytest
 from alembic import command
-from alembic.config import Config
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
-from sqlalchemy import create_engine, text
-from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session
 
 from backend.app import create_app
 from backend.auth import CSRF_COOKIE, CSRF_HEADER, SESSION_COOKIE
-from backend.db import normalise_url
 from backend.models import Base, User
 from backend.services import accounts, patients, runs, sessions
 from backend.settings import Settings
+from tests.support import alembic_config, fresh_database
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
 PASSWORD = "correct horse battery"
-PG_ENV = "NMES_TEST_DATABASE_URL"
-
-
-def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Skip PostgreSQL-only tests without the env variable."""
-    if os.environ.get(PG_ENV):
-        return
-    skip = pytest.mark.skip(reason=f"needs PostgreSQL ({PG_ENV})")
-    for item in items:
-        if "postgres" in item.keywords:
-            item.add_marker(skip)
-
-
-def alembic_config(url: str) -> Config:
-    """Alembic config of the repository, pointed at ``url``."""
-    cfg = Config(str(REPO_ROOT / "alembic.ini"))
-    cfg.set_main_option("script_location", str(REPO_ROOT / "migrations"))
-    cfg.set_main_option("sqlalchemy.url", url)
-    return cfg
 
 
 @pytest.fixture(scope="session")
 def database_url(tmp_path_factory: pytest.TempPathFactory,
                  worker_id: str) -> Iterator[str]:
     """A fresh database for this test session and xdist worker."""
-    base = os.environ.get(PG_ENV)
-    if not base:
-        yield f"sqlite:///{tmp_path_factory.mktemp('db') / 'api.sqlite3'}"
-        return
-    base = normalise_url(base)
-    name = f"nmes_api_{worker_id}_{os.getpid()}"
-    admin = create_engine(base, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}"'))
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    yield make_url(base).set(database=name).render_as_string(hide_password=False)
-    with admin.connect() as conn:
-        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    admin.dispose()
+    with fresh_database(tmp_path_factory.mktemp("db") / "api.sqlite3",
+                        f"nmes_api_{worker_id}_{os.getpid()}") as url:
+        yield url
 
 
 @pytest.fixture(scope="session")

@@ -4,36 +4,24 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
-from sqlalchemy import create_engine, inspect, text
-from sqlalchemy.engine import make_url
+from sqlalchemy import inspect
 
-from backend.db import is_sqlite, make_engine, normalise_url
+from backend.db import is_sqlite, make_engine
 from backend.models import Base
-from tests.api.conftest import PG_ENV, alembic_config
+from tests.support import PG_ENV, alembic_config, fresh_database
 
 
 @pytest.fixture
-def empty_url(tmp_path: object, worker_id: str) -> Iterator[str]:
+def empty_url(tmp_path: Path, worker_id: str) -> Iterator[str]:
     """An empty database (SQLite file, or a fresh PostgreSQL database)."""
-    base = os.environ.get(PG_ENV)
-    if not base:
-        yield f"sqlite:///{tmp_path}/mig.sqlite3"
-        return
-    base = normalise_url(base)
-    name = f"nmes_mig_{worker_id}_{os.getpid()}"
-    admin = create_engine(base, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}"'))
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    yield make_url(base).set(database=name).render_as_string(hide_password=False)
-    with admin.connect() as conn:
-        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    admin.dispose()
+    with fresh_database(tmp_path / "mig.sqlite3", f"nmes_mig_{worker_id}_{os.getpid()}") as url:
+        yield url
 
 
 def diff(url: str) -> list[object]:

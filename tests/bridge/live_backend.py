@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -20,22 +19,14 @@ from typing import Any
 import httpx
 import numpy as np
 from alembic import command
-from alembic.config import Config
 
 from backend.app import create_app
 from backend.services import accounts, patients, runs, sessions
 from backend.services import recording_store as store
 from backend.settings import Settings
+from tests.support import REPO_ROOT, alembic_config, free_port
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
 EMPIRICAL_GAINS = {"alpha1": 1.0, "alpha2": 2.0, "ks": 30.0, "beta": 5.0}
-
-
-def free_port() -> int:
-    """A TCP port free on the loopback interface."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class LiveBackend:
@@ -47,10 +38,7 @@ class LiveBackend:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.proc: subprocess.Popen[bytes] | None = None
-        cfg = Config(str(REPO_ROOT / "alembic.ini"))
-        cfg.set_main_option("script_location", str(REPO_ROOT / "migrations"))
-        cfg.set_main_option("sqlalchemy.url", self.db_url)
-        command.upgrade(cfg, "head")
+        command.upgrade(alembic_config(self.db_url), "head")
         self.app = create_app(Settings(DATABASE_URL=self.db_url, SECRET_KEY="bridge-tests",
                                        REDIS_URL=None, CELERY_BROKER_URL=None))
         self._seed()

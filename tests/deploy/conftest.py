@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -23,34 +22,14 @@ from pathlib import Path
 
 import httpx
 import pytest
-from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
 
-from backend.db import normalise_url
+from tests.support import PG_ENV, REPO_ROOT, pg_database
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-PG_ENV = "NMES_TEST_DATABASE_URL"
 REDIS_ENV = "NMES_TEST_REDIS_URL"
 REDIS_DB = 9
 STOP_ORDER = ("bridge", "worker", "api")
 """Process name prefixes in the order they are stopped."""
-
-
-def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Skip PostgreSQL tests without the env variable."""
-    if os.environ.get(PG_ENV):
-        return
-    skip = pytest.mark.skip(reason=f"needs PostgreSQL ({PG_ENV})")
-    for item in items:
-        if "postgres" in item.keywords:
-            item.add_marker(skip)
-
-
-def free_port() -> int:
-    """A TCP port free on the loopback interface."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def nmes(*args: str) -> list[str]:
@@ -144,17 +123,9 @@ def processes(tmp_path: Path) -> Iterator[Processes]:
 @pytest.fixture
 def pg_url(worker_id: str) -> Iterator[str]:
     """A fresh, empty PostgreSQL database (dropped at the end)."""
-    base = normalise_url(os.environ[PG_ENV])
     name = f"nmes_deploy_{worker_id}_{os.getpid()}_{uuid.uuid4().hex[:6]}"
-    admin = create_engine(base, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    try:
-        yield make_url(base).set(database=name).render_as_string(hide_password=False)
-    finally:
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        admin.dispose()
+    with pg_database(os.environ[PG_ENV], name) as url:
+        yield url
 
 
 @pytest.fixture

@@ -17,7 +17,8 @@ from sqlalchemy.exc import IntegrityError
 from backend import logs
 from backend.db import make_engine, make_sessionmaker
 from backend.services import accounts, patients
-from tests.deploy.conftest import Processes, base_env, free_port, nmes
+from tests.deploy.conftest import Processes, base_env, nmes
+from tests.support import free_port
 
 CODE = "ZQ7731"  # a patient code that must never reach a log
 

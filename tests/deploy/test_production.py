@@ -10,7 +10,8 @@ import pytest
 from sqlalchemy import inspect
 
 from backend.db import make_engine
-from tests.deploy.conftest import REPO_ROOT, Processes, base_env, free_port, nmes
+from tests.deploy.conftest import REPO_ROOT, Processes, base_env, nmes
+from tests.support import free_port
 
 
 @pytest.mark.parametrize("command", [["serve", "--no-migrate"], ["migrate"],

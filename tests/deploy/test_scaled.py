@@ -25,7 +25,8 @@ from sqlalchemy import text
 from backend.auth import CSRF_COOKIE, CSRF_HEADER, SESSION_COOKIE
 from backend.db import make_engine, make_sessionmaker
 from backend.services import accounts, exchange, patients, runs, sessions
-from tests.deploy.conftest import Processes, base_env, free_port, nmes
+from tests.deploy.conftest import Processes, base_env, nmes
+from tests.support import free_port
 
 pytestmark = [pytest.mark.postgres, pytest.mark.slow]
 

@@ -11,7 +11,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.deploy.conftest import REPO_ROOT, base_env, free_port, nmes
+from tests.deploy.conftest import REPO_ROOT, base_env, nmes
+from tests.support import free_port
 
 pytestmark = pytest.mark.slow
 

@@ -24,13 +24,11 @@ from typing import Any
 
 import pytest
 from alembic import command
-from sqlalchemy import create_engine, text
-from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
-from backend.db import make_engine, make_sessionmaker, normalise_url
+from backend.db import make_engine, make_sessionmaker
 from backend.models import Job
-from tests.api.conftest import PG_ENV, alembic_config
+from tests.support import PG_ENV, alembic_config, create_pg_database, drop_pg_database
 from workers import app as worker_app
 from workers import db as worker_db
 from workers.config import WorkerSettings
@@ -40,16 +38,6 @@ REDIS_TEST_URL = "redis://127.0.0.1:6379/7"
 FINAL = ("succeeded", "failed", "cancelled")
 FAST_CONFIG = {"name": "test-fast", "hidden_units": 8, "max_epochs": 5, "lbfgs_iter": 10}
 """A small one-step network: trains in seconds; enough to exercise the path."""
-
-
-def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Skip PostgreSQL tests without the env variable."""
-    if os.environ.get(PG_ENV):
-        return
-    skip = pytest.mark.skip(reason=f"needs PostgreSQL ({PG_ENV})")
-    for item in items:
-        if "postgres" in item.keywords:
-            item.add_marker(skip)
 
 
 @dataclass
@@ -107,23 +95,6 @@ class Stack:
             time.sleep(0.2)
 
 
-def _pg_database(base: str, name: str) -> str:
-    admin = create_engine(normalise_url(base), isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    admin.dispose()
-    return make_url(normalise_url(base)).set(database=name).render_as_string(
-        hide_password=False)
-
-
-def _drop_pg_database(base: str, name: str) -> None:
-    admin = create_engine(normalise_url(base), isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    admin.dispose()
-
-
 def _redis_cleanup(queue: str) -> None:
     import redis
 
@@ -153,7 +124,7 @@ def make_stack(name: str, tmp: Path, worker_id: str, extra_env: dict[str, str] |
         url = f"sqlite:///{tmp / 'nmes.sqlite3'}"
         broker: dict[str, str] = {}
     else:
-        url = _pg_database(base_pg, pg_name)
+        url = create_pg_database(base_pg, pg_name)
         broker = {"CELERY_BROKER_URL": REDIS_TEST_URL}
     env = {"DATABASE_URL": url, "NMES_DATA_DIR": str(tmp / "data"), "NMES_QUEUE": queue,
            "NMES_JOB_LEASE_S": "4", "NMES_SWEEP_INTERVAL_S": "1",
@@ -182,7 +153,7 @@ def make_stack(name: str, tmp: Path, worker_id: str, extra_env: dict[str, str] |
         worker_app.configure(WorkerSettings())
         if name == "pg_redis":
             _redis_cleanup(queue)
-            _drop_pg_database(base_pg, pg_name)
+            drop_pg_database(base_pg, pg_name)
 
 
 @pytest.fixture(params=STACKS)

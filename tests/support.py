@@ -1,0 +1,74 @@
+"""Helpers shared by the test tiers: test databases, migrations, free ports.
+
+Plain functions (no fixtures), imported by the tiers' conftest modules and tests.
+:func:`alembic_config` is the one ``nmes migrate`` uses, so the tests migrate as it does.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from sqlalchemy import create_engine, text
+from sqlalchemy.engine import make_url
+
+from backend.db import normalise_url
+from nmes_cli.serve_cmd import alembic_config as alembic_config  # re-exported for the tiers
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+PG_ENV = "NMES_TEST_DATABASE_URL"
+"""The PostgreSQL server of the tests (any database on it); tests marked ``postgres`` need it."""
+
+
+def free_port() -> int:
+    """A TCP port free on the loopback interface."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def create_pg_database(base: str, name: str) -> str:
+    """Create the empty database ``name`` on the server of ``base`` and return its URL.
+
+    A database of that name left by an earlier run is dropped first.
+    """
+    base = normalise_url(base)
+    admin = create_engine(base, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+    admin.dispose()
+    return make_url(base).set(database=name).render_as_string(hide_password=False)
+
+
+def drop_pg_database(base: str, name: str) -> None:
+    """Drop the database ``name`` on the server of ``base`` (closing its connections)."""
+    admin = create_engine(normalise_url(base), isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    admin.dispose()
+
+
+@contextmanager
+def pg_database(base: str, name: str) -> Iterator[str]:
+    """The URL of a fresh database ``name`` on the server of ``base``, dropped at the end."""
+    url = create_pg_database(base, name)
+    try:
+        yield url
+    finally:
+        drop_pg_database(base, name)
+
+
+@contextmanager
+def fresh_database(sqlite_path: Path, pg_name: str) -> Iterator[str]:
+    """An empty database: the SQLite file ``sqlite_path``, or with :data:`PG_ENV` set a fresh
+    PostgreSQL database ``pg_name`` (dropped at the end)."""
+    base = os.environ.get(PG_ENV)
+    if not base:
+        yield f"sqlite:///{sqlite_path}"
+        return
+    with pg_database(base, pg_name) as url:
+        yield url
