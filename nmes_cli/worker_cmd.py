@@ -20,7 +20,8 @@ def register(sub: Any) -> None:
                    help="jobs run at once by this worker (default 1: training uses 2 threads)")
     p.add_argument("--pool", choices=["prefork", "solo", "threads"], default="prefork",
                    help="Celery execution pool (default prefork; solo runs in this process)")
-    p.add_argument("--loglevel", default="info", help="Celery log level (default info)")
+    p.add_argument("--loglevel", default=None,
+                   help="log level (default: $NMES_LOG_LEVEL, else info)")
     p.add_argument("--hostname", default=None, help="worker name (default celery@host)")
     p.set_defaults(func=run)
 
@@ -43,7 +44,7 @@ def worker_argv(args: argparse.Namespace, queue: str) -> list[str]:
     """Arguments of ``celery worker`` for the options given."""
     if args.concurrency < 1:
         raise SystemExit("nmes worker: --concurrency must be at least 1")
-    argv = ["worker", f"--loglevel={args.loglevel}", f"--pool={args.pool}",
+    argv = ["worker", f"--loglevel={args.loglevel or 'info'}", f"--pool={args.pool}",
             f"--concurrency={args.concurrency}", "--queues", queue, "--without-gossip",
             "--without-mingle"]
     if args.hostname:
@@ -53,11 +54,12 @@ def worker_argv(args: argparse.Namespace, queue: str) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     """Start the worker; returns when it shuts down (SIGTERM: after the running job)."""
-    from backend.logs import configure
+    from backend.logs import configure, resolve_level
     from workers.app import app, settings
 
     try:
         s = settings()
+        args.loglevel = resolve_level(args.loglevel)
         # Celery leaves the root logger alone (worker_hijack_root_logger is off): the same
         # scrubbed, structured handler as the API's then formats Celery's lines and ours.
         configure(level=args.loglevel)
