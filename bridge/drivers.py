@@ -9,15 +9,12 @@ to the runner in a :class:`Device`; nothing in the runner or the safety layer ch
 
 from __future__ import annotations
 
-import logging
 import math
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 from bridge.clock import Clock
 from nmes.plant import VirtualKnee
-
-log = logging.getLogger(__name__)
 
 REST_FAST_FORWARD_S = 1.0
 """Idle gaps longer than this with no stimulation are fast-forwarded with ``VirtualKnee.rest``."""
@@ -149,13 +146,10 @@ class SimulatedDevice:
             self.commands.append((self.clock.now(), self.knee.pw_us))
 
     def set_current_ma(self, current_ma: float) -> None:
-        """Record the current; the virtual knee's current is chosen when it is created."""
-        if not (math.isfinite(current_ma) and current_ma > 0):
-            raise ValueError(f"current_ma must be a finite number > 0, got {current_ma!r}")
-        if abs(current_ma - self.knee.params.current_ma) > 1e-9:
-            log.warning("simulated knee calibrated at %.0f mA; plan asks %.0f mA (ignored)",
-                        self.knee.params.current_ma, current_ma)
-        self.current_ma = float(current_ma)
+        """Set the current of the virtual knee (recruitment follows PW * current)."""
+        self._sync()
+        self.knee.set_current_ma(current_ma)
+        self.current_ma = self.knee.params.current_ma
 
     def set_frequency_hz(self, frequency_hz: float) -> None:
         """Record the frequency (the virtual knee models 25 Hz stimulation)."""

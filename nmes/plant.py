@@ -347,6 +347,25 @@ class VirtualKnee:
         """Stimulation off (PW 0)."""
         self.set_pw(0.0)
 
+    def set_current_ma(self, current_ma: float) -> None:
+        """Set the pulse current (mA), as the clinician does between runs.
+
+        Recruitment follows the charge ``PW * current``: a higher current recruits more at the
+        same PW, so rho_min and rho_max fall. It takes effect at the next integration step;
+        the leg's state, fatigue and the individual are unchanged.
+
+        Raises
+        ------
+        ValueError
+            For a current that is not a finite number > 0.
+        """
+        current = float(current_ma)
+        if not (math.isfinite(current) and current > 0):
+            raise ValueError(f"current_ma must be a finite number > 0, got {current_ma!r}")
+        self.params = replace(self.params, current_ma=current)
+        self._charge_gain = current / self.params.calibration_current_ma
+        self._drive = self._recruit(self._pw_us)
+
     @property
     def pw_us(self) -> float:
         """Pulse width currently delivered (us), after the clamp."""

@@ -105,6 +105,7 @@ def test_current_and_frequency_are_fixed_during_a_run(rig: Rig) -> None:
     outcome, _ = rig.run(controlled_plan(duration_s=2.0, current_ma=90.0), on_sample=try_change)
     assert len(refused) == 2 and outcome.status == "completed"
     assert rig.sim.current_ma == 90.0 and rig.sim.frequency_hz == 25.0
+    assert rig.sim.knee.params.current_ma == 90.0  # the virtual knee stimulated at 90 mA
 
 
 def test_patient_button(rig: Rig) -> None:

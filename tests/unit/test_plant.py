@@ -226,6 +226,26 @@ def test_more_current_recruits_more() -> None:
         VirtualKnee.from_preset("healthy", 2, current_ma=0.0)
 
 
+def test_set_current_between_runs_equals_a_knee_created_at_that_current() -> None:
+    base = quiet("healthy", 2)
+    created = VirtualKnee(replace(base.params, current_ma=100.0), 2)
+    changed = VirtualKnee(base.params, 2)
+    changed.set_current_ma(100.0)
+    for knee in (created, changed):
+        knee.set_pw(150.0)
+        knee.advance(3.0)
+    assert changed.params.current_ma == 100.0
+    assert changed.true_angle_deg == created.true_angle_deg
+    # back to the calibration current: the same PW extends the knee less
+    changed.set_current_ma(base.params.calibration_current_ma)
+    changed.advance(3.0)
+    assert changed.true_angle_deg < created.true_angle_deg - 3.0
+    for bad in (0.0, -5.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="current_ma"):
+            changed.set_current_ma(bad)
+    assert changed.params.current_ma == base.params.calibration_current_ma
+
+
 def test_next_session_recovers_and_varies() -> None:
     knee = VirtualKnee.from_preset("healthy", 4)
     twin = VirtualKnee.from_preset("healthy", 4)
