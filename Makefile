@@ -36,7 +36,7 @@ test: $(DEV_STAMP)
 	$(BIN)/pytest -n 2 -q
 
 test-fast: $(DEV_STAMP)
-	$(BIN)/pytest -q -m "not slow and not postgres and not browser"
+	$(BIN)/pytest -n 2 -q -m "not slow and not postgres and not browser"
 
 # The PostgreSQL + Redis tier (servers on 127.0.0.1; see .ci/run and docs/deploy.md)
 NMES_TEST_DATABASE_URL ?= postgresql+psycopg://postgres@127.0.0.1:5432/test

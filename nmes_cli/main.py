@@ -23,11 +23,13 @@ COMMAND_MODULES = [
     "nmes_cli.serve_cmd",
     "nmes_cli.study_cmd",
 ]
+DESCRIPTION = ("NMES-RISE: closed-loop NMES of the knee with RISE gains tuned per patient "
+               "(the platform, its device bridge and the paper's in-silico study)")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every registered subcommand."""
-    parser = argparse.ArgumentParser(prog="nmes", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="nmes", description=DESCRIPTION)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module_name in COMMAND_MODULES:
         importlib.import_module(module_name).register(sub)
