@@ -541,6 +541,8 @@ class Candidate(BaseModel):
 
     gains: Gains
     cost: Finite | None = None
+    tracks: bool | None = None
+    """Whether the simulated knee reached the reference's tracking band (None: not said)."""
     response: dict[str, Any] | None = None
 
 

@@ -337,11 +337,18 @@ class Candidate:
     pw_us: FloatArray = field(repr=False)
     pw_variation_per_s: float = math.nan
 
+    @property
+    def tracks(self) -> bool:
+        """Whether the simulated knee came within the tracking band of the reference (a
+        non-tracking or unstable run costs at least :data:`NON_TRACKING_COST`)."""
+        return bool(self.cost < NON_TRACKING_COST)
+
     def to_dict(self, *, trajectories: bool = False) -> dict[str, Any]:
         """JSON-ready dict; the trajectories (lists, NaN as null) only when asked."""
         d: dict[str, Any] = {
             "gains": dict(zip(GAIN_NAMES, self.gains.as_tuple(), strict=True)),
             "cost": _finite_or_none(self.cost),
+            "tracks": self.tracks,
             "rmse_deg": _finite_or_none(self.rmse_deg),
             "transient_rmse_deg": _finite_or_none(self.transient_rmse_deg),
             "fast_cost": _finite_or_none(self.fast_cost),

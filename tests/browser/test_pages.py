@@ -105,6 +105,32 @@ def test_history_tables_show_metrics_gains_and_models(world: World, db: Session)
     assert f"/api/v1/runs/{run.id}/samples.csv" in page.text
 
 
+def test_tuning_page_says_when_no_candidate_reaches_the_reference(world: World,
+                                                                  db: Session) -> None:
+    s = db.get(TherapySession, world.ids["session"])
+    rho_run = db.get(Run, world.ids["run"])
+    assert s is not None and rho_run is not None
+    runs.request_stop(db, run=rho_run)
+    sessions.set_rho(db, session=s, rho_min_us=190, rho_max_us=390)
+    s.state = "tuning"  # as after the identification run
+    gains = {"alpha1": 2.0, "alpha2": 3.0, "ks": 25.0, "beta": 4.0}
+    for reference, tracks in (("sine", True), ("step", False)):
+        cost = 4.2 if tracks else 1001.8
+        modeling.create_tuning_result(db, session=s, reference=reference, candidates=[
+            {"gains": gains, "cost": cost, "rmse_deg": 3.0, "tracks": tracks},
+            {"gains": {**gains, "ks": 30.0}, "cost": cost + 0.5, "rmse_deg": 3.1}],  # older shape
+            settings={})
+    db.commit()
+    page = world.client("clinician").get(f"/sessions/{s.id}/tuning")
+    assert page.status_code == 200
+    assert 'id="no-tracking-step"' in page.text and 'id="no-tracking-sine"' not in page.text
+    assert "out of reach with the upper bound of 390 us" in page.text
+    sine = page.text.split('data-reference="sine"')[1].split("</table>")[0]
+    step = page.text.split('data-reference="step"')[1].split("</table>")[0]
+    assert re.findall(r"<td>(yes|no \(NC\)|—)</td>", sine) == ["yes", "—"]
+    assert re.findall(r"<td>(yes|no \(NC\)|—)</td>", step) == ["no (NC)", "—"]
+
+
 def test_static_files_and_plotly_are_served(world: World) -> None:
     anon = world.client("anon")
     assert anon.get("/static/js/runner.js").status_code == 200

@@ -66,6 +66,15 @@ def model() -> NarxMlp:
     return first_order_model()
 
 
+def test_candidates_say_whether_they_reach_the_reference(model: NarxMlp) -> None:
+    reachable = tune_iga(model, "step", seed=1, **PW)
+    # a bound just above rho_min leaves the 30 deg step out of the model's reach
+    capped = tune_iga(model, "step", seed=1, pw0_us=120.0, pw_upper_us=121.0)
+    assert reachable.candidates[0].tracks and reachable.to_dict()["candidates"][0]["tracks"]
+    assert not any(c.tracks for c in capped.candidates)
+    assert not any(c["tracks"] for c in capped.to_dict()["candidates"])
+
+
 def test_presets_match_the_paper() -> None:
     first, later = PRESETS["first-session"], PRESETS["later-session"]
     assert (first.population, first.mutation_rate, first.generations, first.restarts) == \
