@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from html.parser import HTMLParser
 
 from sqlalchemy.orm import Session
 
@@ -129,6 +130,66 @@ def test_tuning_page_says_when_no_candidate_reaches_the_reference(world: World,
     step = page.text.split('data-reference="step"')[1].split("</table>")[0]
     assert re.findall(r"<td>(yes|no \(NC\)|—)</td>", sine) == ["yes", "—"]
     assert re.findall(r"<td>(yes|no \(NC\)|—)</td>", step) == ["no (NC)", "—"]
+
+
+class _FormFields(HTMLParser):
+    """The form fields of a page and the ids its ``<label for=...>`` name."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.label_for: set[str] = set()
+        self.in_label = 0
+        self.fields: list[tuple[str, dict[str, str | None], bool]] = []
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        a = dict(attrs)
+        if tag == "label":
+            self.in_label += 1
+            if a.get("for"):
+                self.label_for.add(str(a["for"]))
+        if tag in ("input", "select", "textarea") and \
+                a.get("type") not in ("hidden", "submit", "button"):
+            self.fields.append((tag, a, self.in_label > 0))
+
+    def handle_endtag(self, tag: str) -> None:
+        if tag == "label":
+            self.in_label -= 1
+
+
+def _parse(html: str) -> _FormFields:
+    parser = _FormFields()
+    parser.feed(html)
+    return parser
+
+
+def unlabelled_fields(html: str) -> list[dict[str, str | None]]:
+    """Fields with no label: none around them, none naming their id, no aria-label(ledby)."""
+    parser = _parse(html)
+    return [a for _, a, nested in parser.fields
+            if not (nested or a.get("aria-label") or a.get("aria-labelledby")
+                    or a.get("id") in parser.label_for)]
+
+
+def test_every_form_field_has_a_label(world: World) -> None:
+    clinician, admin = world.client("clinician"), world.client("admin")
+    new = clinician.post("/api/v1/patients", json={"code": "L1", "condition": "sci"}).json()
+    setup = clinician.post(f"/api/v1/patients/{new['id']}/sessions", json={}).json()
+    pid, sid = world.ids["patient"], world.ids["session"]
+    pages = {
+        world.client("anon"): ["/login"],
+        clinician: ["/patients", "/patients/new", f"/patients/{pid}",
+                    f"/patients/{pid}/history", f"/sessions/{sid}/rho",
+                    f"/sessions/{setup['id']}/setup"],
+        admin: ["/admin/users", "/admin/clinics", "/admin/devices", "/admin/audit"],
+    }
+    checked = 0
+    for client, paths in pages.items():
+        for path in paths:
+            page = client.get(path)
+            assert page.status_code in (200, 401), (path, page.status_code)
+            assert unlabelled_fields(page.text) == [], path
+            checked += len(_parse(page.text).fields)
+    assert checked > 20  # the pages do have forms
 
 
 def test_static_files_and_plotly_are_served(world: World) -> None:
