@@ -188,11 +188,16 @@ def test_a_subscriber_on_one_api_process_gets_the_samples_posted_through_the_oth
     scaled.processes.start(
         "bridge", nmes("bridge", "--backend", f"http://127.0.0.1:{scaled.ports[1]}",
                        "--simulated", "sci", "--seed", "3",
-                       "--journal", str(tmp_path / "journal.sqlite3")),
+                       "--journal", str(tmp_path / "journal.sqlite3"),
+                       # this test is about the stream across processes; on a machine
+                       # crowded by this tier's other processes the real-time rules (tested
+                       # in tests/bridge) could stop the run early, so they are relaxed
+                       "--max-missed-deadlines", "1000", "--link-lost-s", "30"),
         {**scaled.env, "NMES_DEVICE_TOKEN": scaled.ids["token"]})
     reader.join(90)
     assert not reader.is_alive(), f"the live stream did not end\n{scaled.processes.logs()}"
-    assert api2.get(f"/api/v1/runs/{run_id}")["status"] == "completed"
+    run = api2.get(f"/api/v1/runs/{run_id}")
+    assert run["status"] == "completed", (run, scaled.processes.logs())
     chunks = sorted((e for e in events if e["event"] == "chunk"), key=lambda e: e["seq"])
     assert chunks, f"no samples reached API process 1: {events}\n{scaled.processes.logs()}"
     assert [c["seq"] for c in chunks] == list(range(len(chunks)))
