@@ -351,5 +351,8 @@ def test_two_sessions_and_admin_history(stack: Stack, browser: Any) -> None:
     login(tablet, stack, "admin")
     tablet.goto(f"{stack.url}/patients/{patient_id}/history")
     shots(tablet, "admin_history_tablet", full_page=False)
+    for p in (admin, tablet):  # nothing wider than the screen: no sideways scrolling
+        assert p.evaluate("document.documentElement.scrollWidth <= window.innerWidth"), \
+            p.viewport_size
     assert not page.js_errors and not admin.js_errors
     print(f"screenshots: {shots.dir}")
