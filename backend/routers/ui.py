@@ -280,10 +280,26 @@ def _tuning_view(db: Session, session: TherapySession) -> list[dict[str, Any]]:
             for ref, tr in sorted(latest.items())]
 
 
+JOB_LABELS = {
+    ("train_model", None): "Training the patient's model",
+    ("tune_gains", None): "Tuning the gains",
+    ("prepare_next_session", "current"): "Training the model and tuning the gains for this session",
+    ("prepare_next_session", "next"):
+        "Preparing the next session (model retrained on all past data, gains tuned)",
+}
+"""What a job does, in the clinician's words, by (kind, target)."""
+
+
+def job_label(kind: str, params: dict[str, Any] | None) -> str:
+    """The label of a job of ``kind`` (its ``target`` parameter decides for preparations)."""
+    target = (params or {}).get("target") if kind == "prepare_next_session" else None
+    return JOB_LABELS.get((kind, target), kind.replace("_", " "))
+
+
 def _session_jobs(db: Session, session: TherapySession) -> list[dict[str, Any]]:
     jobs = db.scalars(select(Job).where(Job.session_id == session.id).order_by(Job.id))
-    return [{"id": j.id, "kind": j.kind, "state": j.state, "progress": j.progress,
-             "error": j.error} for j in jobs]
+    return [{"id": j.id, "kind": j.kind, "label": job_label(j.kind, j.params), "state": j.state,
+             "progress": j.progress, "error": j.error} for j in jobs]
 
 
 def wizard_context(db: Session, session: TherapySession) -> dict[str, Any]:

@@ -7,7 +7,7 @@ from html.parser import HTMLParser
 
 from sqlalchemy.orm import Session
 
-from backend.models import Run, TherapySession
+from backend.models import Job, Run, TherapySession
 from backend.services import modeling, runs, sessions
 from tests.api.conftest import World
 
@@ -114,6 +114,8 @@ def test_tuning_page_says_when_no_candidate_reaches_the_reference(world: World,
     runs.request_stop(db, run=rho_run)
     sessions.set_rho(db, session=s, rho_min_us=190, rho_max_us=390)
     s.state = "tuning"  # as after the identification run
+    db.add(Job(kind="prepare_next_session", state="succeeded", patient_id=s.patient_id,
+               session_id=s.id, params={"target": "current"}))
     gains = {"alpha1": 2.0, "alpha2": 3.0, "ks": 25.0, "beta": 4.0}
     for reference, tracks in (("sine", True), ("step", False)):
         cost = 4.2 if tracks else 1001.8
@@ -126,6 +128,7 @@ def test_tuning_page_says_when_no_candidate_reaches_the_reference(world: World,
     assert page.status_code == 200
     assert 'id="no-tracking-step"' in page.text and 'id="no-tracking-sine"' not in page.text
     assert "out of reach with the upper bound of 390 us" in page.text
+    assert "Training the model and tuning the gains for this session (job" in page.text
     sine = page.text.split('data-reference="sine"')[1].split("</table>")[0]
     step = page.text.split('data-reference="step"')[1].split("</table>")[0]
     assert re.findall(r"<td>(yes|no \(NC\)|—)</td>", sine) == ["yes", "—"]
