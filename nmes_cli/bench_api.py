@@ -32,21 +32,6 @@ CHUNK = 4000
 RUN_SAMPLES = 12_000
 
 
-def _fresh_database(base: str, name: str) -> str:
-    from sqlalchemy import create_engine, text
-    from sqlalchemy.engine import make_url
-
-    from backend.db import normalise_url
-
-    base = normalise_url(base)
-    admin = create_engine(base, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    admin.dispose()
-    return make_url(base).set(database=name).render_as_string(hide_password=False)
-
-
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -231,7 +216,9 @@ def _stop_latency(ctx: dict[str, Any], base: str, repeats: int) -> tuple[float, 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Set up a fresh database and server, measure, tear down."""
-    base_url = os.environ.get("NMES_BENCH_DATABASE_URL") or _fresh_database(
+    from backend.db import create_pg_database
+
+    base_url = os.environ.get("NMES_BENCH_DATABASE_URL") or create_pg_database(
         os.environ.get("NMES_TEST_DATABASE_URL", DEFAULT_PG), "nmes_bench")
     ctx = _setup(base_url)
     port = _free_port()

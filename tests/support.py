@@ -12,10 +12,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from sqlalchemy import create_engine, text
-from sqlalchemy.engine import make_url
-
-from backend.db import normalise_url
+from backend.db import create_pg_database as create_pg_database  # re-exported for the tiers
+from backend.db import drop_pg_database as drop_pg_database
 from nmes_cli.serve_cmd import alembic_config as alembic_config  # re-exported for the tiers
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -28,28 +26,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
-
-
-def create_pg_database(base: str, name: str) -> str:
-    """Create the empty database ``name`` on the server of ``base`` and return its URL.
-
-    A database of that name left by an earlier run is dropped first.
-    """
-    base = normalise_url(base)
-    admin = create_engine(base, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    admin.dispose()
-    return make_url(base).set(database=name).render_as_string(hide_password=False)
-
-
-def drop_pg_database(base: str, name: str) -> None:
-    """Drop the database ``name`` on the server of ``base`` (closing its connections)."""
-    admin = create_engine(normalise_url(base), isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    admin.dispose()
 
 
 @contextmanager
