@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import queue
 import sqlite3
 import threading
@@ -30,6 +31,9 @@ from typing import Any
 log = logging.getLogger(__name__)
 
 DEFAULT_CHUNK_SAMPLES = 100
+DEFAULT_CHUNK_MAX_S = 0.5
+"""A chunk spans at most this much run time: samples still in the buffer are what a killed
+bridge loses, so 50 Hz runs (identification, rho tests) are cut as often as 200 Hz ones."""
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS runs (
@@ -266,16 +270,22 @@ class ChunkBuffer:
     ----------
     run_id : the run.
     writer : the journal writer thread.
-    chunk_samples : samples per chunk.
+    chunk_samples : samples per chunk at most.
+    chunk_max_s : run time a chunk spans at most (s): a sample at least this much later than
+        the chunk's first one starts the next chunk.
     """
 
     def __init__(self, run_id: int, writer: JournalWriter,
-                 chunk_samples: int = DEFAULT_CHUNK_SAMPLES) -> None:
+                 chunk_samples: int = DEFAULT_CHUNK_SAMPLES,
+                 chunk_max_s: float = DEFAULT_CHUNK_MAX_S) -> None:
         if chunk_samples < 1:
             raise ValueError("chunk_samples must be at least 1")
+        if not (math.isfinite(chunk_max_s) and chunk_max_s > 0):
+            raise ValueError(f"chunk_max_s must be a finite number > 0, got {chunk_max_s!r}")
         self.run_id = run_id
         self.writer = writer
         self.chunk_samples = chunk_samples
+        self.chunk_max_s = float(chunk_max_s)
         self.n_chunks = 0
         self.n_samples = 0
         self._reset()
@@ -290,6 +300,8 @@ class ChunkBuffer:
     def add(self, t_s: float, ref_deg: float, angle_deg: float, pw_us: float,
             extra: dict[str, float]) -> None:
         """Append one sample; a full chunk goes to the writer."""
+        if self._t and t_s - self._t[0] >= self.chunk_max_s - 1e-9:
+            self.flush()
         self._t.append(t_s)
         self._ref.append(ref_deg)
         self._angle.append(angle_deg)

@@ -18,7 +18,13 @@ from typing import Any
 from bridge.client import ApiResponse, BackendClient, LinkError
 from bridge.clock import Clock, MonotonicClock
 from bridge.drivers import Device
-from bridge.journal import DEFAULT_CHUNK_SAMPLES, ChunkBuffer, Journal, JournalWriter
+from bridge.journal import (
+    DEFAULT_CHUNK_MAX_S,
+    DEFAULT_CHUNK_SAMPLES,
+    ChunkBuffer,
+    Journal,
+    JournalWriter,
+)
 from bridge.plan import RunPlan
 from bridge.realtime import is_realtime, set_realtime
 from bridge.runner import Runner, RunOutcome, SampleHook
@@ -37,7 +43,8 @@ class BridgeConfig:
     backend_url, token : where the backend is and the device's API token.
     journal_path : the local SQLite journal.
     safety : limits of the local safety rules.
-    chunk_samples : samples per journaled / uploaded chunk.
+    chunk_samples, chunk_max_s : samples and run time (s) per journaled / uploaded chunk, at
+        most (what a killed bridge loses is the chunk being filled).
     claim_wait_s, command_wait_s : long-poll lengths (claim, commands).
     heartbeat_s : heartbeat period.
     start_timeout_s : how long to keep trying ``started`` before giving the run back.
@@ -50,6 +57,7 @@ class BridgeConfig:
     journal_path: Path
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     chunk_samples: int = DEFAULT_CHUNK_SAMPLES
+    chunk_max_s: float = DEFAULT_CHUNK_MAX_S
     claim_wait_s: float = 5.0
     command_wait_s: float = 10.0
     heartbeat_s: float = 2.0
@@ -248,7 +256,7 @@ class Bridge:
         poller = _CommandPoller(self, plan.run_id, signal)
         poller.start()
         chunk = min(self.config.chunk_samples, plan.max_chunk_samples)
-        buf = ChunkBuffer(plan.run_id, self.writer, chunk)
+        buf = ChunkBuffer(plan.run_id, self.writer, chunk, self.config.chunk_max_s)
         runner = Runner(self.device, self.clock, config=self.config.safety, signal=signal,
                         link=self.link, on_sample=self.on_sample)
         log.info("run %s (%s) starts: %.0f s at Ts = %.3f s", plan.run_id, plan.kind,

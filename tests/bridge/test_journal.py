@@ -102,6 +102,26 @@ def deliver(journal: Journal, api: ContractBackend, **kwargs: float) -> Uploader
     return uploader
 
 
+@pytest.mark.parametrize("rate_hz, per_chunk", [(200, 100), (50, 25)])
+def test_a_chunk_spans_at_most_half_a_second_of_run_time(tmp_path: Path, rate_hz: int,
+                                                         per_chunk: int) -> None:
+    """What a killed bridge loses is the buffer: at 50 Hz it holds 25 samples, not 100."""
+    journal = Journal(tmp_path / "j.db")
+    journal.open_run(1, {"run_id": 1})
+    writer = JournalWriter(journal)
+    buf = ChunkBuffer(1, writer)  # the defaults: 100 samples, 0.5 s
+    n = 3 * rate_hz  # 3 s
+    for k in range(n):
+        buf.add(k / rate_hz, 10.0, 9.0, 100.0, {})
+    buf.flush()
+    writer.close()
+    sizes = [len(c["t_s"]) for c in journal.chunks_of(1)]
+    assert sizes == [per_chunk] * (n // per_chunk)
+    with pytest.raises(ValueError, match="chunk_max_s"):
+        ChunkBuffer(1, writer, chunk_max_s=0.0)
+    journal.close()
+
+
 def test_backoff_doubles_and_is_capped() -> None:
     delays = [backoff_delay_s(k, 0.2, 5.0) for k in range(8)]
     assert delays == [0.2, 0.4, 0.8, 1.6, 3.2, 5.0, 5.0, 5.0]
