@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
+from pathlib import Path
 from typing import Any
 
 
@@ -38,6 +40,13 @@ def run(args: argparse.Namespace) -> int:
 
     if args.seed < 0:
         print("nmes study: --seed must be >= 0", file=sys.stderr)
+        return 2
+    if args.workers is not None and args.workers < 1:
+        print("nmes study: --workers must be at least 1", file=sys.stderr)
+        return 2
+    problem = _unwritable(Path(args.out))
+    if problem:  # said now, not after minutes of simulation
+        print(f"nmes study: cannot write to --out {args.out!r}: {problem}", file=sys.stderr)
         return 2
     subjects = cohort(args.seed, quick=args.quick)
     options = SessionOptions(compare_current_only=not args.no_compare,
@@ -77,3 +86,14 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {paths['markdown']}, {paths['json']}, {paths['html']} "
           f"({study.elapsed_s:.0f} s, {study.workers} workers)")
     return 0
+
+
+def _unwritable(folder: Path) -> str | None:
+    """Why ``folder`` cannot take the study's outputs (created if missing), or None."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return None

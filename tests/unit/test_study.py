@@ -198,6 +198,19 @@ def test_outputs_are_written(sci_history: list[SessionOutcome], tmp_path: Path) 
 
 # --- table formatting ------------------------------------------------------------------------
 
+def test_cli_refuses_an_unwritable_out_folder_before_simulating(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from nmes_cli.main import main
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    assert main(["study", "--quick", "--out", str(blocker / "out")]) == 2
+    err = capsys.readouterr()
+    assert "cannot write to --out" in err.err and "In-silico study" not in err.out
+    assert main(["study", "--quick", "--workers", "0", "--out", str(tmp_path)]) == 2
+    assert "--workers must be at least 1" in capsys.readouterr().err
+
+
 def test_mean_std_reproduces_the_papers_averages() -> None:
     # Table 2, H1 sine: empirical 8.62 (2.87), proposed 5.26 (1.46); H2 empirical TEC 46 (12)
     assert tables.fmt_mean_std([7.494, 8.752, 14.092, 6.377, 6.383]) == "8.62 (2.87)"
