@@ -34,6 +34,8 @@ from pathlib import Path
 from types import FrameType
 from typing import IO, Any
 
+from nmes_cli.serve_cmd import tcp_port
+
 PAPER_EMPIRICAL_SESSION_1 = (1.0, 2.0, 30.0, 5.0)
 # The paper's tuned gains (Table A.5): P1 session i and H1 session v, per reference.
 PAPER_TUNED = {
@@ -56,8 +58,8 @@ def register(sub: Any) -> None:
                    help="no server: simulate one session and write an HTML report")
     web = p.add_argument_group("web demo")
     web.add_argument("--host", default="127.0.0.1", help="bind address (default loopback)")
-    web.add_argument("--port", type=int, default=8000,
-                     help="port (default 8000; a free one if it is taken)")
+    web.add_argument("--port", type=tcp_port, default=8000,
+                     help="port (default 8000; 0 or a taken one: a free one)")
     web.add_argument("--data-dir", type=Path, default=Path("var/demo"),
                      help="database, broker, journal and logs (default var/demo)")
     web.add_argument("--reset", action="store_true", help="delete --data-dir first")
@@ -193,7 +195,9 @@ def run_web(args: argparse.Namespace) -> int:
         shutil.rmtree(data_dir)
     (data_dir / "logs").mkdir(parents=True, exist_ok=True)
     port = args.port
-    if not port_free(args.host, port):
+    if port == 0:
+        port = free_port(args.host)
+    elif not port_free(args.host, port):
         port = free_port(args.host)
         print(f"port {args.port} is taken: using {port}")
     demo = Demo(data_dir=data_dir, host=args.host, port=port)

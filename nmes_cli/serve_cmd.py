@@ -12,12 +12,23 @@ from typing import Any
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
+def tcp_port(text: str) -> int:
+    """``argparse`` type of a TCP port to listen on: 0 (any free one) to 65535."""
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is 0 to 65535, got {port}")
+    return port
+
+
 def register(sub: Any) -> None:
     """Add the ``serve`` and ``migrate`` subcommands."""
     p = sub.add_parser("serve", help="run the clinic and device API (uvicorn)")
     p.add_argument("--host", default="127.0.0.1",
                    help="bind address (default loopback only; 0.0.0.0 to expose)")
-    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--port", type=tcp_port, default=8000)
     p.add_argument("--workers", type=int, default=1,
                    help="API processes (with several, use PostgreSQL and REDIS_URL)")
     p.add_argument("--no-migrate", action="store_true",
@@ -64,6 +75,8 @@ def migrate(url: str, revision: str = "head", *, downgrade: bool = False) -> Non
 
 def run_migrate(args: argparse.Namespace) -> int:
     """``nmes migrate``."""
+    from sqlalchemy.exc import ArgumentError, OperationalError
+
     from backend.settings import Settings
 
     try:
@@ -71,7 +84,14 @@ def run_migrate(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"nmes migrate: {exc}", file=sys.stderr)
         return 2
-    migrate(url, args.revision, downgrade=args.downgrade)
+    try:
+        migrate(url, args.revision, downgrade=args.downgrade)
+    except ArgumentError as exc:
+        print(f"nmes migrate: not a database URL ({exc})", file=sys.stderr)
+        return 2
+    except OperationalError as exc:
+        print(f"nmes migrate: cannot reach the database: {exc.orig}", file=sys.stderr)
+        return 1
     return 0
 
 

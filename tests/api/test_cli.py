@@ -28,3 +28,22 @@ def test_migrate_then_create_admin(tmp_path: Path, monkeypatch: pytest.MonkeyPat
         assert user is not None and user.role == "admin"
         assert accounts.password_hasher().verify("first-admin-pw", user.password_hash)
     engine.dispose()
+
+
+def test_migrate_says_what_is_wrong_with_the_database_url(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["migrate", "--url", "not-a-url"]) == 2
+    assert "not a database URL" in capsys.readouterr().err
+    # a port nothing listens on (port 1 is never a PostgreSQL server here)
+    assert main(["migrate", "--url", "postgresql+psycopg://nobody@127.0.0.1:1/x"]) == 1
+    assert "cannot reach the database" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["serve", "demo"])
+@pytest.mark.parametrize("port", ["99999", "-1", "http"])
+def test_a_bad_port_is_refused_by_the_parser(command: str, port: str,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--port", port])
+    assert exc.value.code == 2
+    assert "argument --port" in capsys.readouterr().err
