@@ -14,7 +14,7 @@ from sqlalchemy.exc import DataError, IntegrityError
 
 from backend import audit
 from backend.db import make_engine, make_sessionmaker
-from backend.errors import DomainError
+from backend.errors import DomainError, validation_detail, validation_errors
 from backend.live import make_hub
 from backend.routers import admin, auth, device, exchange, health, modeling, patients, runs, ui
 from backend.routers import sessions as sessions_router
@@ -95,11 +95,8 @@ def _data_error(_: Request, exc: Exception) -> JSONResponse:
 def _validation_error(_: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, RequestValidationError)
     # the default handler echoes the input, which may hold NaN (not JSON): report loc + msg
-    errors = [{"loc": [p if isinstance(p, int) else str(p) for p in e.get("loc", ())],
-               "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))}
-              for e in exc.errors()]
-    detail = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in errors)
-    return JSONResponse({"detail": detail or "invalid request", "errors": errors},
+    errors = validation_errors(exc.errors())
+    return JSONResponse({"detail": validation_detail(errors), "errors": errors},
                         status_code=422)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 
@@ -50,3 +51,15 @@ class ThrottledError(DomainError):
     """Too many attempts."""
 
     status_code = 429
+
+
+def validation_errors(errors: Sequence[Any]) -> list[dict[str, Any]]:
+    """Pydantic's errors as ``{loc, msg, type}`` (never the input: it may hold NaN or data)."""
+    return [{"loc": [p if isinstance(p, int) else str(p) for p in e.get("loc", ())],
+             "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))} for e in errors]
+
+
+def validation_detail(errors: list[dict[str, Any]]) -> str:
+    """One line naming each wrong field: ``query.q: String should have at most 100 ...``."""
+    return "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in errors) \
+        or "invalid request"

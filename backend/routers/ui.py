@@ -33,7 +33,7 @@ from sqlalchemy.orm import Session
 from backend.auth import AdminPrincipal, CurrentPrincipal, Principal, UserPrincipal
 from backend.dbdeps import DbSession
 from backend.deps import PatientDep, SessionDep, audit_access
-from backend.errors import DomainError
+from backend.errors import DomainError, validation_detail, validation_errors
 from backend.models import (
     AuditEntry,
     Clinic,
@@ -80,7 +80,8 @@ def _error_page(request: Request, status: int, detail: str) -> Response:
         return templates.TemplateResponse(request, "login.html",
                                           {"user": None, "next": request.url.path,
                                            "detail": detail}, status_code=401)
-    titles = {403: "Not allowed", 404: "Not found", 409: "Not possible now"}
+    titles = {403: "Not allowed", 404: "Not found", 409: "Not possible now",
+              422: "Not understood"}
     return templates.TemplateResponse(request, "error.html",
                                       {"user": None, "status": status, "detail": detail,
                                        "title": titles.get(status, "Error")},
@@ -98,8 +99,11 @@ class PageRoute(APIRoute):
                 return await handler(request)
             except DomainError as exc:
                 return _error_page(request, exc.status_code, exc.detail)
-            except RequestValidationError:
-                return _error_page(request, 404, f"no page at {request.url.path}")
+            except RequestValidationError as exc:
+                errors = validation_errors(exc.errors())
+                if all(e["loc"][:1] == ["path"] for e in errors):  # /patients/abc: no such page
+                    return _error_page(request, 404, f"no page at {request.url.path}")
+                return _error_page(request, 422, validation_detail(errors))
 
         return page_handler
 

@@ -30,6 +30,17 @@ def test_clinician_of_another_clinic_gets_403_in_words(world: World) -> None:
         assert "text/html" in r.headers["content-type"]
 
 
+def test_a_bad_query_gets_422_in_words_and_a_bad_path_404(world: World) -> None:
+    clinician, admin = world.client("clinician"), world.client("admin")
+    long_search = clinician.get("/patients", params={"q": "x" * 5000})
+    assert long_search.status_code == 422 and "text/html" in long_search.headers["content-type"]
+    assert "query.q" in long_search.text
+    negative = admin.get("/admin/audit", params={"patient_id": -5})
+    assert negative.status_code == 422 and "query.patient_id" in negative.text
+    assert clinician.get("/patients/abc").status_code == 404
+    assert "no page at /patients/abc" in clinician.get("/patients/abc").text
+
+
 def test_patient_list_is_scoped_to_the_clinic(world: World) -> None:
     mine = world.client("clinician").get("/patients")
     theirs = world.client("other_clinician").get("/patients")
