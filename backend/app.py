@@ -7,10 +7,12 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI, Request
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from sqlalchemy.exc import DataError, IntegrityError
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from backend import audit
 from backend.db import make_engine, make_sessionmaker
@@ -92,6 +94,17 @@ def _data_error(_: Request, exc: Exception) -> JSONResponse:
                         status_code=422)
 
 
+API_PREFIXES = ("/api/", "/static/", "/vendor/", "/healthz", "/readyz", "/openapi.json")
+
+
+async def _http_error(request: Request, exc: Exception) -> Response:
+    """Unknown pages get the HTML 404 page; the API (and files) keep the JSON answer."""
+    assert isinstance(exc, StarletteHTTPException)
+    if exc.status_code == 404 and not request.url.path.startswith(API_PREFIXES):
+        return ui.not_found_page(request)
+    return await http_exception_handler(request, exc)
+
+
 def _validation_error(_: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, RequestValidationError)
     # the default handler echoes the input, which may hold NaN (not JSON): report loc + msg
@@ -149,6 +162,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                    exchange, ui):
         app.include_router(module.router)
     ui.mount_static(app)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(DomainError, _domain_error)
     app.add_exception_handler(IntegrityError, _integrity_error)
     app.add_exception_handler(DataError, _data_error)

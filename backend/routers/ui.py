@@ -88,6 +88,11 @@ def _error_page(request: Request, status: int, detail: str) -> Response:
                                       status_code=status)
 
 
+def not_found_page(request: Request) -> Response:
+    """The HTML 404 page of a path that no route serves (outside the API)."""
+    return _error_page(request, 404, f"no page at {request.url.path}")
+
+
 class PageRoute(APIRoute):
     """A route whose domain and validation errors are answered as HTML pages."""
 
@@ -102,7 +107,7 @@ class PageRoute(APIRoute):
             except RequestValidationError as exc:
                 errors = validation_errors(exc.errors())
                 if all(e["loc"][:1] == ["path"] for e in errors):  # /patients/abc: no such page
-                    return _error_page(request, 404, f"no page at {request.url.path}")
+                    return not_found_page(request)
                 return _error_page(request, 422, validation_detail(errors))
 
         return page_handler

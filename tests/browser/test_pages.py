@@ -39,6 +39,10 @@ def test_a_bad_query_gets_422_in_words_and_a_bad_path_404(world: World) -> None:
     assert negative.status_code == 422 and "query.patient_id" in negative.text
     assert clinician.get("/patients/abc").status_code == 404
     assert "no page at /patients/abc" in clinician.get("/patients/abc").text
+    unknown = clinician.get(f"/sessions/{world.ids['session']}/bogus")
+    assert unknown.status_code == 404 and "text/html" in unknown.headers["content-type"]
+    api = clinician.get("/api/v1/bogus")  # the API keeps its JSON answer
+    assert api.status_code == 404 and api.json() == {"detail": "Not Found"}
 
 
 def test_patient_list_is_scoped_to_the_clinic(world: World) -> None:
