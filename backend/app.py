@@ -94,13 +94,14 @@ def _data_error(_: Request, exc: Exception) -> JSONResponse:
                         status_code=422)
 
 
-API_PREFIXES = ("/api/", "/static/", "/vendor/", "/healthz", "/readyz", "/openapi.json")
+JSON_404_PREFIXES = ("/api/", "/static/", "/vendor/", "/healthz", "/readyz", "/openapi.json")
+"""Paths whose unknown addresses keep the JSON 404 (API, files, health, schema)."""
 
 
 async def _http_error(request: Request, exc: Exception) -> Response:
     """Unknown pages get the HTML 404 page; the API (and files) keep the JSON answer."""
     assert isinstance(exc, StarletteHTTPException)
-    if exc.status_code == 404 and not request.url.path.startswith(API_PREFIXES):
+    if exc.status_code == 404 and not request.url.path.startswith(JSON_404_PREFIXES):
         return ui.not_found_page(request)
     return await http_exception_handler(request, exc)
 
