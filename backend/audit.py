@@ -103,6 +103,18 @@ def flush_pending(db: Session) -> None:
                .values(last_id=last_id, last_hash=last_hash))
 
 
+def record_now(db: Session, **entry: Any) -> None:
+    """Write one entry at once, in its own transaction on ``db``'s database.
+
+    For what must stay in the log although the request's own transaction is rolled back: an
+    access that was refused. Takes the keyword arguments of :func:`record`.
+    """
+    with Session(bind=db.get_bind()) as own:
+        record(own, **entry)
+        flush_pending(own)
+        own.commit()
+
+
 def _discard_pending(db: Session, *_: Any) -> None:
     db.info.pop(_PENDING, None)
 

@@ -14,6 +14,7 @@ from sqlalchemy.orm import Session
 from backend import audit
 from backend.auth import DevicePrincipal, Perm, Principal, UserPrincipal, authorize
 from backend.dbdeps import DbSession
+from backend.errors import ForbiddenError
 from backend.models import Job, ModelVersion, Patient, Run, TherapySession, TuningResult
 from backend.schemas import PathId
 from backend.services import modeling, patients, runs, sessions
@@ -29,7 +30,13 @@ def audit_access(db: Session, principal: Principal, action: str, resource: str,
 
 def _clinic_check(db: Session, principal: Principal, patient_id: int, what: str) -> Patient:
     patient = patients.get_patient(db, patient_id=patient_id)
-    authorize(principal, Perm.CLINIC, clinic_id=patient.clinic_id, what=what)
+    try:
+        authorize(principal, Perm.CLINIC, clinic_id=patient.clinic_id, what=what)
+    except ForbiddenError:
+        # a refused attempt on a patient's data is kept, although the request is rolled back
+        audit.record_now(db, actor=principal.actor(), action="denied", resource="patient",
+                         resource_id=patient_id, patient_id=patient_id, detail={"what": what})
+        raise
     return patient
 
 

@@ -30,12 +30,23 @@ def test_reads_and_writes_are_recorded_with_who_and_where(world: World, db: Sess
     assert actions.count(("read", "patient")) == 3 and ("update", "patient") in actions
     assert all(r.actor_kind == "user" and r.actor_id == world.ids["clinician"] for r in rows)
     assert all(r.ip == "testclient" for r in rows)
-    # a refused access changes nothing, not even the log
+    # a refused access changes no data, but the attempt is logged (who, what, from where)
     n = len(rows)
-    world.client("other_clinician").get(f"/api/v1/patients/{world.ids['patient']}")
+    other = world.client("other_clinician")
+    assert other.get(f"/api/v1/patients/{world.ids['patient']}").status_code == 403
+    assert other.patch(f"/api/v1/patients/{world.ids['patient']}",
+                       json={"notes": "overwritten"}).status_code == 403
     db.expire_all()
-    assert len(db.scalars(select(AuditEntry).where(
-        AuditEntry.patient_id == world.ids["patient"])).all()) == n
+    after = db.scalars(select(AuditEntry).where(AuditEntry.patient_id == world.ids["patient"])
+                       .order_by(AuditEntry.id)).all()
+    denied = after[n:]
+    assert [(r.action, r.resource) for r in denied] == [("denied", "patient")] * 2
+    assert all(r.actor_id == world.ids["other_clinician"] and r.ip == "testclient"
+               for r in denied)
+    assert "belongs to another clinic" not in str(denied[0].detail)  # the target, not the reason
+    assert world.client("clinician").get(
+        f"/api/v1/patients/{world.ids['patient']}").json()["notes"] == "left knee"
+    assert verify(world)["ok"] is True
 
 
 def test_chain_verifies_when_untouched(world: World) -> None:
