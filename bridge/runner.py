@@ -228,8 +228,8 @@ class Runner:
             latency = time.monotonic() - self.signal.received_at
         if cause is None and isinstance(program, RhoTestSequence) and not program.done:
             program.time_is_up(n * ts)
-        if cause is None and not (is_done() or not isinstance(program, RhoTestSequence)):
-            cause, t = StopCause.DURATION_LIMIT, n * ts  # the rho search did not fit the plan
+            if not program.done:  # the rho search did not fit the plan
+                cause, t = StopCause.DURATION_LIMIT, n * ts
         timing = TimingStats.from_samples(compute_s, late_s, missed_total)
         rho = program.result() if isinstance(program, RhoTestSequence) else None
         if cause is not None:

@@ -217,9 +217,10 @@ class TuningCost:
     Attributes
     ----------
     cost : (B,) what the tuner minimises: ``breakdown.cost + weight x pw_variation_per_s``
-        for a run that tracks (comes within the band at least once); an unstable or a
-        non-tracking run keeps its SPEC 5 cost (:data:`nmes.simulation.UNSTABLE_COST`,
-        :data:`nmes.simulation.NON_TRACKING_COST` + J).
+        for a run that tracks (comes within the band at least once); an unstable run costs
+        :data:`nmes.simulation.UNSTABLE_COST`, a non-tracking one
+        :data:`nmes.simulation.NON_TRACKING_COST` + J, or + the centre distance term when a
+        box is given (:func:`tuning_cost`).
     breakdown : SPEC 5's J = RMSE + transient RMSE and its penalties (nmes.simulation).
     pw_variation_per_s : (B,) see :func:`pw_variation_per_s`.
     """

@@ -54,6 +54,7 @@ def fit(series: Sequence[Series], config: IdentificationConfig, seed: int,
     norm = Standardisation.fit(data, config.residual)
     # anchors after the standardisation: they add knowledge, not a shift of the data's scale
     train_part = [*train_part, *rest_anchors(train_part, config)]
+    # one epoch count across warm start, free-run training and restarts
     epochs = itertools.count()
     report = None if progress is None else (lambda _e, loss: progress(next(epochs), loss))
     best: tuple[float, NarxNet] | None = None
@@ -63,11 +64,10 @@ def fit(series: Sequence[Series], config: IdentificationConfig, seed: int,
                       config.monotone_pw)
         if config.objective == "one_step":
             val = _fit_one_step(net, train_part, val_part, config, config.max_epochs, gen,
-                                report, 0)
+                                report)
         else:
-            _fit_one_step(net, train_part, [], config, WARM_START_EPOCHS, gen, report, 0)
-            val = _fit_free_run(net, train_part, val_part, config, gen, report,
-                                WARM_START_EPOCHS)
+            _fit_one_step(net, train_part, [], config, WARM_START_EPOCHS, gen, report)
+            val = _fit_free_run(net, train_part, val_part, config, gen, report)
         if best is None or val < best[0]:
             best = (val, net)
     assert best is not None
@@ -101,7 +101,7 @@ def _penalty(net: NarxNet, weight_decay: float) -> torch.Tensor:
 
 def _fit_one_step(net: NarxNet, train_part: Sequence[Series], val_part: Sequence[Series],
                   config: IdentificationConfig, epochs: int, gen: torch.Generator,
-                  progress: Progress | None, first_epoch: int) -> float:
+                  progress: Progress | None) -> float:
     """Series-parallel training: full-batch L-BFGS on the standardised one-step MSE.
 
     Returns the best validation loss (inf without validation data)."""
@@ -129,7 +129,7 @@ def _fit_one_step(net: NarxNet, train_part: Sequence[Series], val_part: Sequence
                                                dtype=DTYPE) * noise_scale
         loss = float(opt.step(closure).detach())
         if progress is not None:
-            progress(first_epoch + epoch, loss)
+            progress(epoch, loss)
         if z_val is not None and y_val is not None:
             with torch.no_grad():
                 val = float(torch.mean((net.forward_z(z_val) - y_val) ** 2))
@@ -159,20 +159,20 @@ def _windows(part: Sequence[Series], length: int, stride: int, lag: int, ts_s: f
 
 def _fit_free_run(net: NarxNet, train_part: Sequence[Series], val_part: Sequence[Series],
                   config: IdentificationConfig, gen: torch.Generator,
-                  progress: Progress | None, first_epoch: int) -> float:
+                  progress: Progress | None) -> float:
     """Simulation-error training: BPTT through free runs of windows, early stopping.
 
     Returns the best validation free-run MSE (deg^2; inf without validation data)."""
     net.to(FREE_RUN_DTYPE)
     try:
-        return _free_run_epochs(net, train_part, val_part, config, gen, progress, first_epoch)
+        return _free_run_epochs(net, train_part, val_part, config, gen, progress)
     finally:
         net.to(DTYPE)
 
 
 def _free_run_epochs(net: NarxNet, train_part: Sequence[Series], val_part: Sequence[Series],
                      config: IdentificationConfig, gen: torch.Generator,
-                     progress: Progress | None, first_epoch: int) -> float:
+                     progress: Progress | None) -> float:
     lag = config.max_lag
     longest = max(len(s) for s in train_part) - lag
     length = max(1, min(config.window_samples, longest))
@@ -198,7 +198,7 @@ def _free_run_epochs(net: NarxNet, train_part: Sequence[Series], val_part: Seque
             opt.step()
             total += float(loss.detach()) * batch.numel()
         if progress is not None:
-            progress(first_epoch + epoch, total / order.numel())
+            progress(epoch, total / order.numel())
         if val_part and stopper.update(_free_run_mse(net, val_part, lag, val_length,
                                                      config.ts_s)):
             break
