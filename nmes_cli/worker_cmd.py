@@ -40,11 +40,11 @@ def describe(settings: Any) -> str:
     return f"nmes worker: queue {settings.queue!r}, broker {broker}, database {db}"
 
 
-def worker_argv(args: argparse.Namespace, queue: str) -> list[str]:
+def worker_argv(args: argparse.Namespace, queue: str, loglevel: str) -> list[str]:
     """Arguments of ``celery worker`` for the options given."""
     if args.concurrency < 1:
         raise SystemExit("nmes worker: --concurrency must be at least 1")
-    argv = ["worker", f"--loglevel={args.loglevel or 'info'}", f"--pool={args.pool}",
+    argv = ["worker", f"--loglevel={loglevel}", f"--pool={args.pool}",
             f"--concurrency={args.concurrency}", "--queues", queue, "--without-gossip",
             "--without-mingle"]
     if args.hostname:
@@ -59,13 +59,13 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         s = settings()
-        args.loglevel = resolve_level(args.loglevel)
+        loglevel = resolve_level(args.loglevel)
         # Celery leaves the root logger alone (worker_hijack_root_logger is off): the same
         # scrubbed, structured handler as the API's then formats Celery's lines and ours.
-        configure(level=args.loglevel)
+        configure(level=loglevel)
     except ValueError as exc:  # settings refused, e.g. the default secret in production
         print(f"nmes worker: {exc}", file=sys.stderr)
         return 2
     print(describe(s), flush=True)
-    app.worker_main(worker_argv(args, s.queue))
+    app.worker_main(worker_argv(args, s.queue, loglevel))
     return 0
