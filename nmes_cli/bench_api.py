@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -30,12 +29,6 @@ from typing import Any
 DEFAULT_PG = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 CHUNK = 4000
 RUN_SAMPLES = 12_000
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _chunk_bytes(seq: int, ts_s: float = 0.005) -> bytes:
@@ -217,11 +210,12 @@ def _stop_latency(ctx: dict[str, Any], base: str, repeats: int) -> tuple[float, 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Set up a fresh database and server, measure, tear down."""
     from backend.db import create_pg_database
+    from nmes_cli.demo_cmd import free_port
 
     base_url = os.environ.get("NMES_BENCH_DATABASE_URL") or create_pg_database(
         os.environ.get("NMES_TEST_DATABASE_URL", DEFAULT_PG), "nmes_bench")
     ctx = _setup(base_url)
-    port = _free_port()
+    port = free_port()
     workers = int(os.environ.get("NMES_BENCH_API_WORKERS", "2"))
     proc = _start_server(base_url, port, workers)
     base = f"http://127.0.0.1:{port}"

@@ -172,8 +172,8 @@ def port_free(host: str, port: int) -> bool:
     return True
 
 
-def free_port(host: str) -> int:
-    """A port the system says is free on ``host``."""
+def free_port(host: str = "127.0.0.1") -> int:
+    """A port the system says is free on ``host`` (default the loopback interface)."""
     with socket.socket() as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])

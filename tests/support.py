@@ -7,25 +7,18 @@ Plain functions (no fixtures), imported by the tiers' conftest modules and tests
 from __future__ import annotations
 
 import os
-import socket
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 from backend.db import create_pg_database as create_pg_database  # re-exported for the tiers
 from backend.db import drop_pg_database as drop_pg_database
+from nmes_cli.demo_cmd import free_port as free_port  # re-exported for the tiers
 from nmes_cli.serve_cmd import alembic_config as alembic_config  # re-exported for the tiers
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PG_ENV = "NMES_TEST_DATABASE_URL"
 """The PostgreSQL server of the tests (any database on it); tests marked ``postgres`` need it."""
-
-
-def free_port() -> int:
-    """A TCP port free on the loopback interface."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @contextmanager

@@ -12,7 +12,6 @@ import importlib.util
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -21,27 +20,19 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-from alembic import command
-from alembic.config import Config
 from sqlalchemy.orm import sessionmaker
 
 from backend.db import make_engine
 from backend.services import accounts
+from nmes_cli.serve_cmd import migrate
+from tests.support import REPO_ROOT, free_port
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update",
                  "--disable-sync"]
 PASSWORD = "clinic-password-1"
 STOP_LINE = re.compile(r"^(\S+ \S+) WARNING .*run (\d+): stop requested")
-
-
-def free_port() -> int:
-    """A TCP port free on the loopback interface."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def has_worker_command() -> bool:
@@ -80,10 +71,7 @@ class Stack:
 
     def migrate_and_seed(self) -> None:
         """Schema at head; clinics A and B, admin, clinicians of A and B, device of A."""
-        cfg = Config(str(REPO_ROOT / "alembic.ini"))
-        cfg.set_main_option("script_location", str(REPO_ROOT / "migrations"))
-        cfg.set_main_option("sqlalchemy.url", self.db_url)
-        command.upgrade(cfg, "head")
+        migrate(self.db_url)  # as `nmes migrate` does
         engine = make_engine(self.db_url)
         with sessionmaker(engine)() as db:
             a = accounts.create_clinic(db, name="Clinic A")
