@@ -15,7 +15,7 @@ from backend import audit
 from backend.auth import DevicePrincipal, Perm, Principal, UserPrincipal, authorize
 from backend.dbdeps import DbSession
 from backend.errors import ForbiddenError
-from backend.models import Job, ModelVersion, Patient, Run, TherapySession, TuningResult
+from backend.models import Job, ModelVersion, Patient, Run, TherapySession, TuningRecord
 from backend.schemas import PathId
 from backend.services import modeling, patients, runs, sessions
 
@@ -81,7 +81,7 @@ def load_model(model_id: PathId, principal: UserPrincipal, db: DbSession) -> Mod
     return mv
 
 
-def load_tuning(tuning_id: PathId, principal: UserPrincipal, db: DbSession) -> TuningResult:
+def load_tuning(tuning_id: PathId, principal: UserPrincipal, db: DbSession) -> TuningRecord:
     """The tuning result of the path, if the user may see its patient."""
     tr = modeling.get_tuning_result(db, tuning_id=tuning_id)
     _clinic_check(db, principal, tr.patient_id, f"tuning result {tuning_id}")
@@ -103,5 +103,5 @@ TherapySessionDep = Annotated[TherapySession, Depends(load_session)]
 RunDep = Annotated[Run, Depends(load_run)]
 DeviceRunDep = Annotated[Run, Depends(load_device_run)]
 ModelDep = Annotated[ModelVersion, Depends(load_model)]
-TuningDep = Annotated[TuningResult, Depends(load_tuning)]
+TuningDep = Annotated[TuningRecord, Depends(load_tuning)]
 JobDep = Annotated[Job, Depends(load_job)]

@@ -327,7 +327,7 @@ class ModelTrainingRun(Base):
                                         primary_key=True)
 
 
-class TuningResult(Base):
+class TuningRecord(Base):
     """The IGA's ranked candidates for one reference, and the gains the clinician chose."""
 
     __tablename__ = "tuning_results"

@@ -538,7 +538,7 @@ class RhoStep(BaseModel):
     angle_deg: Finite
 
 
-class RhoResult(BaseModel):
+class RhoResultIn(BaseModel):
     """Outcome of a rho test."""
 
     rho_min_us: PwUs | None = None
@@ -562,7 +562,7 @@ class FinishIn(BaseModel):
     n_chunks: Annotated[int, NUMBER, Field(ge=0, le=MAX_CHUNKS)]
     n_samples: Annotated[int, NUMBER, Field(ge=0, le=100_000_000)]
     timing: Timing | None = None
-    rho_result: RhoResult | None = None
+    rho_result: RhoResultIn | None = None
 
 
 class FinishOut(BaseModel):
@@ -598,7 +598,7 @@ class ModelOut(Orm):
     run_ids: list[int]
 
 
-class Candidate(BaseModel):
+class CandidateIn(BaseModel):
     """One ranked gain set of the tuner."""
 
     gains: Gains
@@ -612,7 +612,7 @@ class TuningIn(BaseModel):
     """A tuning result (the workers write these; the API lets an offline tuner do it too)."""
 
     reference: Reference
-    candidates: Annotated[list[Candidate], Field(min_length=1, max_length=200)]
+    candidates: Annotated[list[CandidateIn], Field(min_length=1, max_length=200)]
     settings: dict[str, Any] = Field(default_factory=dict)
     model_version_id: IdField | None = None
 

@@ -104,7 +104,7 @@ class TimingStats:
 
 
 @dataclass(frozen=True)
-class RunOutcome:
+class RunEnd:
     """How a run ended, as reported to the backend with ``finish``."""
 
     run_id: int
@@ -149,7 +149,7 @@ class Runner:
         self.on_sample = on_sample
         self.stimulator = GuardedStimulator(device.stimulator)
 
-    def execute(self, plan: RunPlan, sink: SampleSink) -> RunOutcome:
+    def execute(self, plan: RunPlan, sink: SampleSink) -> RunEnd:
         """Run ``plan`` to its end or its first stop cause; samples go to ``sink``.
 
         Never raises for a failing driver, during the run or when arming it (a stimulator
@@ -166,7 +166,7 @@ class Runner:
                                     frequency_hz=plan.frequency_hz)
             except Exception:  # e.g. the stimulator refuses its initialisation
                 log.exception("run %s: the stimulator could not be armed", plan.run_id)
-                return RunOutcome(run_id=plan.run_id, status="stopped",
+                return RunEnd(run_id=plan.run_id, status="stopped",
                                   stop_cause=StopCause.BRIDGE_ERROR.value, stop_t_s=0.0,
                                   n_samples=0, timing=TimingStats.from_samples([], [], 0))
             with _gc_paused(self.pause_gc):
@@ -175,7 +175,7 @@ class Runner:
             self.stimulator.stop()
 
     def _loop(self, plan: RunPlan, program: RunProgram, monitor: SafetyMonitor,
-              sink: SampleSink) -> RunOutcome:
+              sink: SampleSink) -> RunEnd:
         ts = program.ts_s
         n = min(n_samples(program), round(plan.duration_s / ts))
         rest = plan.resting_angle_deg
@@ -249,7 +249,7 @@ class Runner:
         rho = program.result() if isinstance(program, RhoTestSequence) else None
         if cause is not None:
             log.warning("run %s stopped at t=%.3f s: %s", plan.run_id, t, cause.value)
-        return RunOutcome(
+        return RunEnd(
             run_id=plan.run_id, status="stopped" if cause else "completed",
             stop_cause=cause.value if cause else None, stop_t_s=t if cause else None,
             n_samples=n_recorded, timing=timing, rho_result=rho, stop_latency_s=latency)

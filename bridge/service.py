@@ -27,7 +27,7 @@ from bridge.journal import (
 )
 from bridge.plan import RunPlan
 from bridge.realtime import is_realtime, set_realtime
-from bridge.runner import Runner, RunOutcome, SampleHook
+from bridge.runner import RunEnd, Runner, SampleHook
 from bridge.safety import LinkMonitor, PlanRefusedError, SafetyConfig, StopCause, StopSignal
 from bridge.uploader import Uploader, backoff_delay_s
 
@@ -136,7 +136,7 @@ class Bridge:
         self.stopped = threading.Event()
         self.current_run_id: int | None = None
         self.current_signal: StopSignal | None = None
-        self.outcomes: list[RunOutcome] = []
+        self.outcomes: list[RunEnd] = []
         self.journal = Journal(config.journal_path)
         self.uploader = Uploader(self.journal, self.new_client(),
                                  base_delay_s=config.upload_base_delay_s,
@@ -194,7 +194,7 @@ class Bridge:
                 self.stopped.wait(delay)
 
     # -------------------------------------------------------------------------------- runs
-    def claim_and_run(self, wait_s: float) -> RunOutcome | None:
+    def claim_and_run(self, wait_s: float) -> RunEnd | None:
         """Claim the next confirmed run (long poll ``wait_s``) and execute it.
 
         Returns its outcome, or None if no run came, the plan was refused or the backend did
@@ -248,7 +248,7 @@ class Bridge:
             attempt += 1
         return False
 
-    def _execute(self, plan: RunPlan) -> RunOutcome:
+    def _execute(self, plan: RunPlan) -> RunEnd:
         signal = StopSignal()
         self.current_signal, self.current_run_id = signal, plan.run_id
         if self.stopped.is_set():
@@ -277,7 +277,7 @@ class Bridge:
         return outcome
 
 
-def finish_report(outcome: RunOutcome, n_chunks: int) -> dict[str, Any]:
+def finish_report(outcome: RunEnd, n_chunks: int) -> dict[str, Any]:
     """The body of ``POST runs/{id}/finish`` for a run's outcome."""
     return {"status": outcome.status, "stop_cause": outcome.stop_cause,
             "stop_t_s": outcome.stop_t_s, "n_chunks": n_chunks,

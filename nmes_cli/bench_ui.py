@@ -21,7 +21,7 @@ N_SESSIONS = 5
 def _seed(app: Any) -> tuple[int, int]:
     import numpy as np
 
-    from backend.models import Run, RunChunk, TherapySession, TuningResult, utcnow
+    from backend.models import Run, RunChunk, TherapySession, TuningRecord, utcnow
     from backend.services import accounts, modeling, patients
     from backend.services import recording_store as store
     from nmes.metrics import run_metrics
@@ -65,7 +65,7 @@ def _seed(app: Any) -> tuple[int, int]:
                           "cost": 5.0 + k, "response": {"t_s": t[::4].tolist(),
                                                         "angle_deg": ref_deg[::4].tolist()}}
                          for k in range(6)]
-                db.add(TuningResult(patient_id=patient.id, session_id=s.id, reference=ref,
+                db.add(TuningRecord(patient_id=patient.id, session_id=s.id, reference=ref,
                                     candidates=cands, chosen_index=0,
                                     chosen_gains=cands[0]["gains"]))
             modeling.create_model_version(db, patient_id=patient.id, weights=b"w" * 1000,

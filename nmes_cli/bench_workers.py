@@ -68,7 +68,7 @@ def _measure(url: str, tmp: Path, n_patients: int) -> dict[str, Any]:
     from sqlalchemy import func, select
 
     from backend.db import make_engine, make_sessionmaker
-    from backend.models import Job, ModelVersion, Patient, TuningResult
+    from backend.models import Job, ModelVersion, Patient, TuningRecord
     from backend.services import jobs as job_service
     from backend.services import modeling
     from workers import app as worker_app
@@ -113,8 +113,8 @@ def _measure(url: str, tmp: Path, n_patients: int) -> dict[str, Any]:
     with factory() as db:
         models = db.scalar(select(func.count()).select_from(ModelVersion)
                            .where(ModelVersion.job_id.in_(ids)))
-        tunings = db.scalar(select(func.count()).select_from(TuningResult)
-                            .where(TuningResult.job_id.in_(ids)))
+        tunings = db.scalar(select(func.count()).select_from(TuningRecord)
+                            .where(TuningRecord.job_id.in_(ids)))
     states = [j[0] for j in jobs]
     run_s = sorted(j[1] for j in jobs)
     return {

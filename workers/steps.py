@@ -25,7 +25,7 @@ from sqlalchemy.orm import Session
 
 from backend import audit
 from backend.errors import InvalidError
-from backend.models import ModelVersion, TuningResult
+from backend.models import ModelVersion, TuningRecord
 from backend.services import jobs, modeling
 from nmes import pipeline
 from nmes.identification import IdentificationConfig
@@ -180,8 +180,8 @@ def _model_of_job(db: Session, job_id: int | None) -> int | None:
 def _tuning_of_job(db: Session, job_id: int | None, reference: str) -> int | None:
     if job_id is None:
         return None
-    return db.scalar(select(TuningResult.id).where(TuningResult.job_id == job_id,
-                                                   TuningResult.reference == reference))
+    return db.scalar(select(TuningRecord.id).where(TuningRecord.job_id == job_id,
+                                                   TuningRecord.reference == reference))
 
 
 def _model_weights(db: Session, model_version_id: int, patient_id: int) -> bytes:

@@ -8,7 +8,7 @@ from backend.auth import UserPrincipal
 from backend.dbdeps import DbSession
 from backend.deps import TherapySessionDep, TuningDep, audit_access
 from backend.live import status_event
-from backend.models import Run, TuningResult
+from backend.models import Run, TuningRecord
 from backend.routers.views import session_out
 from backend.schemas import (
     ChooseIn,
@@ -150,7 +150,7 @@ def plan_run(body: RunPlanIn, session: TherapySessionDep, principal: UserPrincip
 
 @router.get("/sessions/{session_id}/tuning-results", response_model=list[TuningOut])
 def list_tuning(session: TherapySessionDep, principal: UserPrincipal,
-                db: DbSession) -> list[TuningResult]:
+                db: DbSession) -> list[TuningRecord]:
     """The session's tuning results."""
     audit_access(db, principal, "read", "tuning_list", session.id, session.patient_id)
     return modeling.list_tuning_results(db, session_id=session.id)
@@ -159,7 +159,7 @@ def list_tuning(session: TherapySessionDep, principal: UserPrincipal,
 @router.post("/sessions/{session_id}/tuning-results", response_model=TuningOut,
              status_code=201, responses=STEP_ERRORS)
 def create_tuning(body: TuningIn, session: TherapySessionDep, principal: UserPrincipal,
-                  db: DbSession) -> TuningResult:
+                  db: DbSession) -> TuningRecord:
     """Store ranked candidates of a tuner run for this session (workers do it directly)."""
     sessions.require_state(session, "tuning")
     tr = modeling.create_tuning_result(
@@ -171,7 +171,7 @@ def create_tuning(body: TuningIn, session: TherapySessionDep, principal: UserPri
 
 
 @router.get("/tuning-results/{tuning_id}", response_model=TuningOut)
-def get_tuning(tuning: TuningDep, principal: UserPrincipal, db: DbSession) -> TuningResult:
+def get_tuning(tuning: TuningDep, principal: UserPrincipal, db: DbSession) -> TuningRecord:
     """A tuning result with its ranked candidates."""
     audit_access(db, principal, "read", "tuning_result", tuning.id, tuning.patient_id)
     return tuning
@@ -180,7 +180,7 @@ def get_tuning(tuning: TuningDep, principal: UserPrincipal, db: DbSession) -> Tu
 @router.post("/tuning-results/{tuning_id}/choose", response_model=TuningOut,
              responses=STEP_ERRORS)
 def choose(body: ChooseIn, tuning: TuningDep, principal: UserPrincipal,
-           db: DbSession) -> TuningResult:
+           db: DbSession) -> TuningRecord:
     """The clinician picks a candidate's gains for this reference."""
     assert principal.user is not None
     tr = modeling.choose_gains(db, tuning=tuning, user_id=principal.user.id,

@@ -30,7 +30,7 @@ from backend.models import (
     Patient,
     Run,
     TherapySession,
-    TuningResult,
+    TuningRecord,
     User,
 )
 from backend.services import accounts, flows, modeling, runs, sessions
@@ -43,7 +43,7 @@ from nmes.recordings import Recording
 from nmes.study import SessionOptions, SessionOutcome, SubjectSpec, run_study
 from nmes.study.cohort import session_seeds
 from nmes.study.session import REFERENCES, ROLE_IDENTIFICATION, ROLE_RHO_TEST
-from nmes.tuning import TuningResult as IgaResult
+from nmes.tuning import TuningResult
 
 DEMO_CLINIC = "Demo clinic"
 ADMIN_USERNAME, ADMIN_PASSWORD = "admin", "demo-admin-password"
@@ -372,8 +372,8 @@ def store_recording(db: Session, run: Run, rec: Recording) -> None:
                           columns={c: v[start:start + size].tolist() for c, v in cols.items()})
 
 
-def store_tuning(db: Session, *, session: TherapySession, reference: str, result: IgaResult,
-                 model_version_id: int, clinician_id: int, at: dt.datetime) -> TuningResult:
+def store_tuning(db: Session, *, session: TherapySession, reference: str, result: TuningResult,
+                 model_version_id: int, clinician_id: int, at: dt.datetime) -> TuningRecord:
     """The IGA's ranked candidates; the clinician took the top-ranked one (as in the study)."""
     candidates, settings = modeling.tuning_json(result)
     tr = modeling.create_tuning_result(db, session=session, reference=reference,

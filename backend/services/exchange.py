@@ -19,7 +19,7 @@ from backend.models import (
     Run,
     RunChunk,
     TherapySession,
-    TuningResult,
+    TuningRecord,
     utcnow,
 )
 from backend.services import recording_store as store
@@ -143,7 +143,7 @@ def patient_record(db: Session, *, patient: Patient) -> dict[str, Any]:
                           .order_by(TherapySession.number)).all()
     runs = db.scalars(select(Run).where(Run.patient_id == patient.id).order_by(Run.id)).all()
     models = db.scalars(select(ModelVersion).where(ModelVersion.patient_id == patient.id)).all()
-    tunings = db.scalars(select(TuningResult).where(TuningResult.patient_id == patient.id)).all()
+    tunings = db.scalars(select(TuningRecord).where(TuningRecord.patient_id == patient.id)).all()
     return {
         "format": "nmes-patient-export/1", "exported_at": utcnow(),
         "patient": _row(patient), "sessions": [_row(s) for s in sessions],

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from sqlalchemy.orm import Session
 
-from backend.models import Job, Run, TherapySession, TuningResult
+from backend.models import Job, Run, TherapySession, TuningRecord
 from backend.services import jobs, modeling
 from backend.states import RUN_FINISHED, SessionState
 
@@ -35,7 +35,7 @@ def run_finalized(db: Session, *, run: Run) -> Job | None:
     return jobs.enqueue_first_session(db, session=session, requested_by_id=run.created_by_id)
 
 
-def rho_recorded(db: Session, *, session: TherapySession) -> list[TuningResult]:
+def rho_recorded(db: Session, *, session: TherapySession) -> list[TuningRecord]:
     """After the rho values were set: give the session the gains prepared for it, if any."""
     return modeling.attach_prepared_tuning(db, session=session)
 

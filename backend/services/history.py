@@ -13,7 +13,7 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from backend.models import Clinic, Patient, Run, TherapySession, TuningResult
+from backend.models import Clinic, Patient, Run, TherapySession, TuningRecord
 from backend.services import modeling, sessions
 from backend.services.pages import run_view
 from backend.states import RUN_FINISHED
@@ -48,7 +48,7 @@ def _cell(run: Run | None) -> dict[str, Any]:
 
 
 def history_tables(session_list: Sequence[TherapySession], run_list: Sequence[Run],
-                   tunings: Sequence[TuningResult]) -> dict[str, Any]:
+                   tunings: Sequence[TuningRecord]) -> dict[str, Any]:
     """The paper's per-patient tables: metrics per session (empirical vs tuned), gains."""
     by_session: dict[int | None, list[Run]] = {}
     for r in run_list:
@@ -86,7 +86,7 @@ def candidate_trace(candidate: dict[str, Any], settings: dict[str, Any]) -> dict
 
 
 def simulated_traces(run_list: Sequence[Run],
-                     tunings: Sequence[TuningResult]) -> dict[int, dict[str, Any]]:
+                     tunings: Sequence[TuningRecord]) -> dict[int, dict[str, Any]]:
     """Per tuned run, the model's simulated response of its gains (the chosen candidate)."""
     by_id = {t.id: t for t in tunings}
     out: dict[int, dict[str, Any]] = {}
@@ -105,8 +105,8 @@ def history_page(db: Session, *, patient: Patient) -> dict[str, Any]:
     session_list = sessions.list_sessions(db, patient_id=patient.id)
     run_list = list(db.scalars(select(Run).where(Run.patient_id == patient.id)
                                .order_by(Run.id)))
-    tunings = list(db.scalars(select(TuningResult).where(TuningResult.patient_id == patient.id)
-                              .order_by(TuningResult.id)))
+    tunings = list(db.scalars(select(TuningRecord).where(TuningRecord.patient_id == patient.id)
+                              .order_by(TuningRecord.id)))
     models = modeling.list_model_versions(db, patient_id=patient.id)
     tables = history_tables(session_list, run_list, tunings)
     bars = {ref: {"sessions": [f"S{row['session'].number}" for row in tables["rows"]],

@@ -26,7 +26,7 @@ from backend.models import (
     Patient,
     Run,
     TherapySession,
-    TuningResult,
+    TuningRecord,
     utcnow,
 )
 from backend.states import JOB_FINAL, SESSION_STEPS, SessionState
@@ -35,7 +35,7 @@ from nmes.control import RiseGains
 if TYPE_CHECKING:
     from nmes.identification.ensemble import ModelEnsemble
     from nmes.identification.model import TrainedModel
-    from nmes.tuning import TuningResult as IgaResult
+    from nmes.tuning import TuningResult
 
 JOB_KINDS = ("train_model", "tune_gains", "prepare_next_session")
 TRAJECTORY_DT_S = 0.05
@@ -96,7 +96,7 @@ def _check_candidate(c: dict[str, Any], i: int) -> None:
 def create_tuning_result(
     db: Session, *, session: TherapySession, reference: str, candidates: list[dict[str, Any]],
     settings: dict[str, Any], model_version_id: int | None = None, job_id: int | None = None,
-) -> TuningResult:
+) -> TuningRecord:
     """Store the IGA's ranked candidates (best first) for one reference of a session."""
     if reference not in ("sine", "step"):
         raise InvalidError("reference must be 'sine' or 'step'")
@@ -108,7 +108,7 @@ def create_tuning_result(
         mv = get_model_version(db, model_id=model_version_id)
         if mv.patient_id != session.patient_id:
             raise InvalidError(f"model {model_version_id} belongs to another patient")
-    tr = TuningResult(patient_id=session.patient_id, session_id=session.id, reference=reference,
+    tr = TuningRecord(patient_id=session.patient_id, session_id=session.id, reference=reference,
                       candidates=candidates, settings=settings, model_version_id=model_version_id,
                       job_id=job_id)
     db.add(tr)
@@ -116,20 +116,20 @@ def create_tuning_result(
     return tr
 
 
-def get_tuning_result(db: Session, *, tuning_id: int) -> TuningResult:
+def get_tuning_result(db: Session, *, tuning_id: int) -> TuningRecord:
     """The tuning result or 404."""
-    return get_or_404(db, TuningResult, tuning_id, "tuning result")
+    return get_or_404(db, TuningRecord, tuning_id, "tuning result")
 
 
-def list_tuning_results(db: Session, *, session_id: int) -> list[TuningResult]:
+def list_tuning_results(db: Session, *, session_id: int) -> list[TuningRecord]:
     """A session's tuning results."""
-    return list(db.scalars(select(TuningResult).where(TuningResult.session_id == session_id)
-                           .order_by(TuningResult.id)))
+    return list(db.scalars(select(TuningRecord).where(TuningRecord.session_id == session_id)
+                           .order_by(TuningRecord.id)))
 
 
 def choose_gains(
-    db: Session, *, tuning: TuningResult, user_id: int, candidate_index: int,
-) -> TuningResult:
+    db: Session, *, tuning: TuningRecord, user_id: int, candidate_index: int,
+) -> TuningRecord:
     """The clinician picks one ranked candidate (allowed while the session is at tuning)."""
     session = db.get(TherapySession, tuning.session_id) if tuning.session_id else None
     if session is not None and session.state not in ("tuning", "controlled"):
@@ -218,7 +218,7 @@ def store_model(db: Session, *, patient_id: int, trained: TrainedModel | ModelEn
     return mv
 
 
-def tuning_json(result: IgaResult, *, trajectory_dt_s: float = TRAJECTORY_DT_S
+def tuning_json(result: TuningResult, *, trajectory_dt_s: float = TRAJECTORY_DT_S
                 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """(candidates, settings) of a tuning result as the platform stores them.
 
@@ -252,7 +252,7 @@ def tuning_json(result: IgaResult, *, trajectory_dt_s: float = TRAJECTORY_DT_S
 def store_tuning(db: Session, *, patient_id: int, session_id: int | None, target: str,
                  reference: str, candidates: list[dict[str, Any]], settings: dict[str, Any],
                  model_version_id: int, job_id: int | None, actor: audit.Actor
-                 ) -> TuningResult:
+                 ) -> TuningRecord:
     """Store a job's ranked candidates (:func:`tuning_json`); a second attempt gets the first's.
 
     ``target "current"`` stores them for ``session_id``; ``"next"`` for the patient's next
@@ -260,8 +260,8 @@ def store_tuning(db: Session, *, patient_id: int, session_id: int | None, target
     (:func:`attach_prepared_tuning` hands them to that session when it reaches tuning).
     """
     if job_id is not None:
-        existing = db.scalar(select(TuningResult).where(TuningResult.job_id == job_id,
-                                                        TuningResult.reference == reference))
+        existing = db.scalar(select(TuningRecord).where(TuningRecord.job_id == job_id,
+                                                        TuningRecord.reference == reference))
         if existing is not None:
             return existing
     for_session = session_id if target == "current" else _next_open_session(db, patient_id,
@@ -269,7 +269,7 @@ def store_tuning(db: Session, *, patient_id: int, session_id: int | None, target
     settings = dict(settings)
     if target == "next":
         settings["prepared_after_session_id"] = session_id
-    tr = TuningResult(patient_id=patient_id, session_id=for_session, reference=reference,
+    tr = TuningRecord(patient_id=patient_id, session_id=for_session, reference=reference,
                       candidates=candidates, settings=settings,
                       model_version_id=model_version_id, job_id=job_id)
     db.add(tr)
@@ -289,19 +289,19 @@ def _next_open_session(db: Session, patient_id: int, after_id: int | None) -> in
     return db.scalar(stmt.order_by(TherapySession.number.desc()).limit(1))
 
 
-def attach_prepared_tuning(db: Session, *, session: TherapySession) -> list[TuningResult]:
+def attach_prepared_tuning(db: Session, *, session: TherapySession) -> list[TuningRecord]:
     """Give a session the gains prepared for it after the previous session closed.
 
     Takes the newest unattached tuning result per reference of the patient that was prepared
     after an earlier session of this patient; call it when a later session reaches tuning.
     """
-    rows = db.scalars(select(TuningResult).where(
-        TuningResult.patient_id == session.patient_id, TuningResult.session_id.is_(None))
-        .order_by(TuningResult.id.desc())).all()
+    rows = db.scalars(select(TuningRecord).where(
+        TuningRecord.patient_id == session.patient_id, TuningRecord.session_id.is_(None))
+        .order_by(TuningRecord.id.desc())).all()
     earlier = set(db.scalars(select(TherapySession.id).where(
         TherapySession.patient_id == session.patient_id,
         TherapySession.number < session.number)))
-    attached: dict[str, TuningResult] = {}
+    attached: dict[str, TuningRecord] = {}
     for tr in rows:
         if tr.reference not in attached and tr.settings.get("prepared_after_session_id") in earlier:
             tr.session_id = session.id

@@ -24,7 +24,7 @@ from backend.models import (
     Patient,
     Run,
     TherapySession,
-    TuningResult,
+    TuningRecord,
 )
 from backend.schemas import RunOut
 from backend.services import accounts, modeling, patients, sessions
@@ -94,11 +94,11 @@ def next_session_status(db: Session, patient: Patient,
                                       Job.kind == "prepare_next_session")
                     .order_by(Job.id.desc()).limit(1))
     since = max((s.closed_at for s in session_list if s.closed_at), default=None)
-    stmt = select(TuningResult.reference).where(TuningResult.patient_id == patient.id)
+    stmt = select(TuningRecord.reference).where(TuningRecord.patient_id == patient.id)
     if since is not None:
-        stmt = stmt.where(TuningResult.created_at >= since)
+        stmt = stmt.where(TuningRecord.created_at >= since)
     open_ids = [s.id for s in session_list if s.state != "closed"]
-    stmt = stmt.where((TuningResult.session_id.is_(None)) | (TuningResult.session_id.in_(open_ids)))
+    stmt = stmt.where((TuningRecord.session_id.is_(None)) | (TuningRecord.session_id.in_(open_ids)))
     return {**model_state(db, patient.id), "job": job,
             "gains_ready": sorted(set(db.scalars(stmt)))}
 
@@ -188,7 +188,7 @@ def _session_jobs(db: Session, session: TherapySession) -> list[dict[str, Any]]:
 
 
 def _tuning_view(db: Session, session: TherapySession) -> list[dict[str, Any]]:
-    latest: dict[str, TuningResult] = {}  # one per reference: the newest tuning
+    latest: dict[str, TuningRecord] = {}  # one per reference: the newest tuning
     for tr in modeling.list_tuning_results(db, session_id=session.id):
         latest[tr.reference] = tr
     return [{"id": tr.id, "reference": tr.reference, "candidates": tr.candidates,

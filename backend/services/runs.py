@@ -18,7 +18,7 @@ from sqlalchemy.orm import Session
 
 from backend.db import lock_for_write
 from backend.errors import ConflictError, InvalidError, NotFoundError
-from backend.models import Run, RunChunk, TherapySession, TuningResult, utcnow
+from backend.models import Run, RunChunk, TherapySession, TuningRecord, utcnow
 from backend.services import recording_store as store
 from backend.services.sessions import require_state
 from backend.states import RUN_ACTIVE, RUN_FINISHED, RUN_ON_DEVICE, RUN_TERMINAL
@@ -86,12 +86,12 @@ def _busy(session_id: int, run_id: int | None) -> ConflictError:
 
 def _chosen_gains(db: Session, session: TherapySession, reference: str,
                   tuning_result_id: int | None) -> tuple[dict[str, float], int]:
-    stmt = select(TuningResult).where(TuningResult.session_id == session.id,
-                                      TuningResult.reference == reference,
-                                      TuningResult.chosen_gains.is_not(None))
+    stmt = select(TuningRecord).where(TuningRecord.session_id == session.id,
+                                      TuningRecord.reference == reference,
+                                      TuningRecord.chosen_gains.is_not(None))
     if tuning_result_id is not None:
-        stmt = stmt.where(TuningResult.id == tuning_result_id)
-    tr = db.scalar(stmt.order_by(TuningResult.chosen_at.desc()).limit(1))
+        stmt = stmt.where(TuningRecord.id == tuning_result_id)
+    tr = db.scalar(stmt.order_by(TuningRecord.chosen_at.desc()).limit(1))
     if tr is None or tr.chosen_gains is None:
         raise ConflictError(f"session {session.id} has no tuned gains chosen for the {reference} "
                             "reference: choose a candidate, or plan the run with empirical gains")

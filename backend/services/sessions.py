@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session
 
 from backend.db import get_or_404
 from backend.errors import ConflictError, InvalidError
-from backend.models import Device, Patient, Run, TherapySession, TuningResult, utcnow
+from backend.models import Device, Patient, Run, TherapySession, TuningRecord, utcnow
 from backend.states import RUN_ACTIVE, RUN_FINISHED, SESSION_STEPS
 from nmes.control import STIMULATOR_PW_LIMIT_US
 
@@ -205,8 +205,8 @@ def complete_tuning(db: Session, *, session: TherapySession,
                     allow_without_tuned_gains: bool = False) -> TherapySession:
     """Steps 5-6 done: needs gains chosen for at least one reference, unless overridden."""
     require_state(session, "tuning")
-    chosen = db.scalar(select(exists().where(TuningResult.session_id == session.id,
-                                             TuningResult.chosen_gains.is_not(None))))
+    chosen = db.scalar(select(exists().where(TuningRecord.session_id == session.id,
+                                             TuningRecord.chosen_gains.is_not(None))))
     if not chosen and not allow_without_tuned_gains:
         raise ConflictError(f"session {session.id}: no tuned gains chosen yet; choose a candidate "
                             "(POST /api/v1/tuning-results/{id}/choose) or pass "

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from backend.models import ModelVersion, TuningResult
+from backend.models import ModelVersion, TuningRecord
 from nmes.metrics import TRACKING_BAND_DEG, tec_s
 from nmes.paper import GAIN_NAMES, TUNED_GAIN_RANGES
 from nmes.references import TRANSIENT_S
@@ -69,7 +69,7 @@ def _distance(g1: dict[str, float], g2: dict[str, float]) -> float:
                for k in GAIN_NAMES)
 
 
-def candidate_views(tr: TuningResult) -> list[dict[str, Any]]:
+def candidate_views(tr: TuningRecord) -> list[dict[str, Any]]:
     """The distinct candidates of a tuning result, best first, as the page shows them.
 
     Each keeps its ``index`` in ``tr.candidates`` (what the choose endpoint takes) and says

@@ -14,7 +14,7 @@ from bridge.clock import SimulatedClock
 from bridge.drivers import Device, Goniometer, LatchingStopButton, SimulatedDevice
 from bridge.journal import ChunkBuffer, Journal, JournalWriter
 from bridge.plan import RunPlan
-from bridge.runner import Runner, RunOutcome, SampleHook
+from bridge.runner import RunEnd, Runner, SampleHook
 from bridge.safety import LinkMonitor, SafetyConfig, StopSignal
 from nmes.plant import VirtualKnee
 
@@ -93,7 +93,7 @@ class Rig:
 
     def run(self, plan_json: dict[str, Any], *, config: SafetyConfig = OFFLINE,
             link: LinkMonitor | None = None, on_sample: SampleHook | None = None,
-            ) -> tuple[RunOutcome, Runner]:
+            ) -> tuple[RunEnd, Runner]:
         plan = RunPlan.from_json(plan_json, config)
         device = Device(self.sim, self.goniometer or self.sim, self.button)
         runner = Runner(device, self.clock, config=config, signal=self.signal, link=link,

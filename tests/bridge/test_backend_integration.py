@@ -19,7 +19,7 @@ import pytest
 
 from bridge.clock import MonotonicClock
 from bridge.drivers import SimulatedDevice
-from bridge.runner import RunOutcome
+from bridge.runner import RunEnd
 from bridge.safety import SafetyConfig
 from bridge.service import Bridge, BridgeConfig
 from tests.bridge.live_backend import REPO_ROOT, LiveBackend
@@ -43,7 +43,7 @@ class BridgeThread:
                               upload_base_delay_s=0.05, upload_max_delay_s=0.5)
         self.bridge = Bridge(config, self.sim.device(), clock=clock)
         self.bridge.start()
-        self.outcome: RunOutcome | None = None
+        self.outcome: RunEnd | None = None
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
 
@@ -52,7 +52,7 @@ class BridgeThread:
         while self.outcome is None and time.monotonic() < deadline:
             self.outcome = self.bridge.claim_and_run(2.0)
 
-    def join(self, timeout_s: float = 60.0) -> RunOutcome:
+    def join(self, timeout_s: float = 60.0) -> RunEnd:
         self.thread.join(timeout_s)
         assert self.outcome is not None, "the bridge did not run the planned run"
         return self.outcome

@@ -7,7 +7,7 @@ import pytest
 from sqlalchemy import select
 
 from backend import job_queue
-from backend.models import Job, ModelVersion, Patient, TherapySession, TuningResult
+from backend.models import Job, ModelVersion, Patient, TherapySession, TuningRecord
 from backend.services import flows, jobs, modeling, sessions
 from nmes.plant import VirtualKnee
 from tests.integration import seeding
@@ -54,7 +54,7 @@ def test_next_session_is_prepared_from_exactly_the_right_recordings(stack: Stack
         assert lineage == history.training_runs
         assert not set(lineage) & set(history.empirical)
         assert len(history.tuned) == 6 and len(history.imported_tuned) == 1
-        tunings = db.scalars(select(TuningResult).where(TuningResult.job_id == job_id)).all()
+        tunings = db.scalars(select(TuningRecord).where(TuningRecord.job_id == job_id)).all()
         assert sorted(t.reference for t in tunings) == ["sine", "step"]
         for t in tunings:
             assert t.model_version_id == models[0].id and t.session_id is None
@@ -72,8 +72,8 @@ def test_next_session_is_prepared_from_exactly_the_right_recordings(stack: Stack
         attached = modeling.list_tuning_results(db, session_id=nxt.id)
         assert sorted(t.id for t in attached) == sorted(t.id for t in tunings)
         # the cancelled jobs never produced anything
-        assert count(stack.factory, select(TuningResult.id).where(
-            TuningResult.job_id.in_(others))) == 0
+        assert count(stack.factory, select(TuningRecord.id).where(
+            TuningRecord.job_id.in_(others))) == 0
     assert ("running", "training") in seen and seen[-1] == ("succeeded", "done")
     assert done.progress["history"]["training"] and done.progress["history"]["step"]
 
@@ -197,8 +197,8 @@ def test_cancelled_tuning_stops_and_stores_nothing(stack: Stack) -> None:
     done = stack.wait(job_id, timeout_s=30)
     assert done.state == "cancelled", (done.error, stack.logs())
     assert done.progress["generation"] < done.progress["generations"] / 10
-    assert count(stack.factory, select(TuningResult.id).where(
-        TuningResult.job_id == job_id)) == 0
+    assert count(stack.factory, select(TuningRecord.id).where(
+        TuningRecord.job_id == job_id)) == 0
     # the worker is free again: a new job runs
     with stack.factory() as db:
         patient = db.get(Patient, patient_id)
