@@ -11,10 +11,12 @@ from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
-from sqlalchemy.exc import DataError, IntegrityError
+from sqlalchemy.exc import DataError, IntegrityError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from backend import audit, job_queue
+from backend.admission import RETRY_AFTER_S, Admission, LoadShedding, PollReads
 from backend.db import make_engine, make_sessionmaker
 from backend.errors import DomainError, validation_detail, validation_errors
 from backend.live import make_hub
@@ -108,6 +110,16 @@ def _data_error(_: Request, exc: Exception) -> JSONResponse:
                         status_code=422)
 
 
+def _database_busy(_: Request, exc: Exception) -> JSONResponse:
+    """No connection within the pool timeout, or the database refused or broke one (down,
+    too many connections, locked, a deadlock): nothing was stored, retrying is safe."""
+    reason = str(getattr(exc, "orig", exc)).splitlines()[0][:200]
+    return JSONResponse({"detail": f"the database is busy or unavailable ({reason}): nothing "
+                                   f"was changed, retry after {RETRY_AFTER_S} s",
+                         "retry_after_s": RETRY_AFTER_S},
+                        status_code=503, headers={"Retry-After": str(RETRY_AFTER_S)})
+
+
 JSON_404_PREFIXES = ("/api/", "/static/", "/vendor/", "/healthz", "/readyz", "/openapi.json")
 """Paths whose unknown addresses keep the JSON 404 (API, files, health, schema)."""
 
@@ -157,7 +169,9 @@ def _openapi(app: FastAPI) -> Callable[[], dict[str, Any]]:
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app: engine, sessions (with the audit hook), live hub, routes."""
     settings = settings or Settings()
-    engine = make_engine(settings.database_url)
+    engine = make_engine(settings.database_url, pool_size=settings.db_pool_size,
+                         max_overflow=settings.db_max_overflow,
+                         pool_timeout=settings.db_pool_timeout_s)
     factory = make_sessionmaker(engine)
     audit.install(factory, settings)
     hub = NotifyingHub(make_hub(settings.redis_url), make_notifier(settings.redis_url))
@@ -183,6 +197,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings, app.state.engine, app.state.sessionmaker = settings, engine, factory
     app.state.live, app.state.notifier = hub, hub.notifier
     app.state.open_polls = {}  # device id -> long polls open in this process
+    app.state.poll_reads = PollReads()
     for module in (health, auth, admin, patients, sessions_router, runs, modeling, device,
                    exchange, ui):
         app.include_router(module.router)
@@ -194,7 +209,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_exception_handler(IntegrityError, _integrity_error)
     app.add_exception_handler(DataError, _data_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(PoolTimeoutError, _database_busy)
+    app.add_exception_handler(OperationalError, _database_busy)
     app.openapi = _openapi(app)  # type: ignore[method-assign]
     app.add_middleware(BodyLimit)
+    app.add_middleware(LoadShedding, admission=Admission(settings.max_requests,
+                                                         settings.request_queue_s))
     app.add_middleware(SecurityHeaders, hsts=settings.secure_cookies)  # outermost: every answer
     return app

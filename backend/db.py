@@ -37,13 +37,23 @@ def _sqlite_on_connect(dbapi_conn: Any, _record: Any) -> None:
     cur.close()
 
 
+POOL_ARGS = ("pool_size", "max_overflow", "pool_timeout")
+
+
 def make_engine(url: str, **kwargs: Any) -> Engine:
-    """Create the engine for ``url``; creates the folder of an SQLite file."""
+    """Create the engine for ``url``; creates the folder of an SQLite file.
+
+    ``pool_size``, ``max_overflow`` and ``pool_timeout`` (s) size the connection pool (an API
+    process passes its settings, see :mod:`backend.admission`); they are ignored for an
+    in-memory SQLite database (one connection per thread).
+    """
     url = normalise_url(url)
     if is_sqlite(url):
         db_path = make_url(url).database
         if db_path and db_path != ":memory:":
             Path(db_path).parent.mkdir(parents=True, exist_ok=True)
+        else:
+            kwargs = {k: v for k, v in kwargs.items() if k not in POOL_ARGS}
         engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30},
                                **kwargs)
         event.listen(engine, "connect", _sqlite_on_connect)

@@ -1,10 +1,11 @@
 """Prometheus metrics of the API (``GET /metrics``, prometheus-client exposition format).
 
 Counted by each process: samples ingested, chunk upload latency, open long polls (by kind),
-missed deadlines the bridges report. Read from the database at scrape time (the same on every
-process): runs by state, durations of finished jobs by kind. With ``PROMETHEUS_MULTIPROC_DIR``
-set (several API processes) the per-process metrics are summed over the processes by
-prometheus-client's multiprocess collector; without it a scrape sees the process it reached.
+requests shed (503), missed deadlines the bridges report. Read from the database at scrape
+time (the same on every process): runs by state, durations of finished jobs by kind. With
+``PROMETHEUS_MULTIPROC_DIR`` set (several API processes) the per-process metrics are summed
+over the processes by prometheus-client's multiprocess collector; without it a scrape sees
+the process it reached.
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ CHUNK_SECONDS = Histogram("nmes_chunk_upload_seconds", "Time to handle a chunk u
                           buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0))
 LONG_POLLS = Gauge("nmes_long_polls_open", "Device long polls open", ["kind"],
                    multiprocess_mode="livesum")
+REQUESTS_SHED = Counter("nmes_requests_shed",
+                        "Requests answered 503 + Retry-After because every request slot of "
+                        "the process was in use (load shedding)")
 MISSED_DEADLINES = Counter("nmes_bridge_missed_deadlines",
                            "Missed real-time deadlines reported by bridges in finish reports")
 

@@ -23,6 +23,12 @@ KNOWN_DEFAULT_KEYS = frozenset({
 """Keys that a production installation refuses although they may be long enough: the project's
 own development default and placeholders of tutorials and compose files."""
 
+POLL_READ_SLOTS = 4
+"""Database reads that the waiting long polls of one API process make at once."""
+POOL_RESERVE = POLL_READ_SLOTS + 2
+"""Connections a process needs beside its admitted requests': the waiting long polls' reads,
+the run sweeper and a refusal's audit entry (written in a transaction of its own)."""
+
 IpNetwork = ipaddress.IPv4Network | ipaddress.IPv6Network
 
 
@@ -51,7 +57,8 @@ class Settings(BaseSettings):
     ``AUDIT_KEY``, ``NMES_ENV``, ``NMES_DATA_DIR``, ``NMES_TRUSTED_PROXIES``,
     ``NMES_AUDIT_ANCHOR``, ``NMES_AUDIT_CHECKPOINT_S``, ``NMES_API_DOCS``,
     ``NMES_DEVICE_LEASE_S``, ``NMES_STOP_GRACE_S``, ``NMES_RUN_SWEEP_S``, ``NMES_METRICS_TOKEN``,
-    ``NMES_QUEUE``,
+    ``NMES_MAX_REQUESTS``, ``NMES_REQUEST_QUEUE_S``, ``NMES_DB_POOL_SIZE``,
+    ``NMES_DB_MAX_OVERFLOW``, ``NMES_DB_POOL_TIMEOUT_S``, ``NMES_QUEUE``,
     ``NMES_TRAINING_CONFIG``. The broker, the queue and the training configuration are what
     the API needs to queue a job; the workers' settings extend these
     (``workers.config.WorkerSettings``).
@@ -85,6 +92,18 @@ class Settings(BaseSettings):
     """A stop the bridge has not answered with its finish report within this ends the run."""
     run_sweep_s: float = Field(default=1.0, ge=0, alias="NMES_RUN_SWEEP_S")
     """Period of the run sweeper of each API process (0: none)."""
+    max_requests: int = Field(default=10, ge=1, le=500, alias="NMES_MAX_REQUESTS")
+    """Requests one API process handles at once (long polls only until they start to wait);
+    beyond, a request waits in line up to ``request_queue_s``, then gets 503 + Retry-After."""
+    request_queue_s: float = Field(default=1.0, ge=0, le=30, alias="NMES_REQUEST_QUEUE_S")
+    """The longest wait in line for a request slot (s); 0: shed at once."""
+    db_pool_size: int = Field(default=0, ge=0, alias="NMES_DB_POOL_SIZE")
+    """Database connections kept by one API process; 0 (default): ``max_requests`` +
+    :data:`POOL_RESERVE`, the fewest with which no admitted request waits for one."""
+    db_max_overflow: int = Field(default=4, ge=0, alias="NMES_DB_MAX_OVERFLOW")
+    """Connections opened beyond the pool in a burst (closed again when returned)."""
+    db_pool_timeout_s: float = Field(default=5.0, gt=0, alias="NMES_DB_POOL_TIMEOUT_S")
+    """The longest wait for a connection (s); then the request gets 503 + Retry-After."""
     session_max_age_s: int = 12 * 3600
     login_max_failures: int = 5
     """Failed logins of one username from one address per window (then 429 for that pair)."""
@@ -119,6 +138,14 @@ class Settings(BaseSettings):
             if self.audit_key is not None and secret_key_problem(self.audit_key):
                 raise ValueError(f"NMES_ENV=production: AUDIT_KEY "
                                  f"{secret_key_problem(self.audit_key)}")
+        if self.db_pool_size == 0:
+            self.db_pool_size = self.max_requests + POOL_RESERVE
+        elif self.db_pool_size < self.max_requests + POOL_RESERVE:
+            raise ValueError(
+                f"NMES_DB_POOL_SIZE={self.db_pool_size} is too small for NMES_MAX_REQUESTS="
+                f"{self.max_requests}: admitted requests would wait for a connection; use at "
+                f"least {self.max_requests + POOL_RESERVE} (the requests + {POOL_RESERVE} for "
+                "the long polls' reads, the sweeper and refusals' audit entries) or 0")
         if not self.database_url:
             self.database_url = f"sqlite:///{(self.data_dir / 'nmes.sqlite3').as_posix()}"
         if self.audit_anchor_path is None:

@@ -24,10 +24,12 @@ class LinkError(ConnectionError):
 
 @dataclass(frozen=True)
 class ApiResponse:
-    """Status code and decoded JSON body (None for an empty body)."""
+    """Status code, decoded JSON body (None for an empty body) and the answer's
+    ``Retry-After`` in seconds (None when absent or not a number of seconds)."""
 
     status: int
     body: Any
+    retry_after_s: float | None = None
 
     @property
     def ok(self) -> bool:
@@ -36,7 +38,8 @@ class ApiResponse:
 
     @property
     def retryable(self) -> bool:
-        """5xx and 429 may be retried unchanged; other 4xx must not."""
+        """5xx (a 503 of a busy server included) and 429 may be retried unchanged; other 4xx
+        must not."""
         return self.status >= 500 or self.status == 429
 
     def detail(self) -> str:
@@ -44,6 +47,17 @@ class ApiResponse:
         if isinstance(self.body, dict) and "detail" in self.body:
             return f"{self.status}: {self.body['detail']}"
         return f"{self.status}: {self.body!r}"
+
+
+def retry_after_s(header: str | None) -> float | None:
+    """A ``Retry-After`` header's delay in seconds (the delta-seconds form), else None."""
+    if header is None:
+        return None
+    try:
+        value = float(header.strip())
+    except ValueError:
+        return None  # an HTTP date: the backend never sends one
+    return value if 0 <= value < float("inf") else None
 
 
 class DeliveryApi(Protocol):
@@ -93,7 +107,7 @@ class BackendClient:
             body = r.json() if r.content else None
         except ValueError:
             body = r.text
-        resp = ApiResponse(r.status_code, body)
+        resp = ApiResponse(r.status_code, body, retry_after_s(r.headers.get("retry-after")))
         if resp.ok and self.link is not None:
             self.link.touch()
         return resp

@@ -4,9 +4,10 @@ The uploader thread sends the oldest pending chunk, then the next, ...; a run's 
 goes once none of its chunks is pending. Because chunk uploads are idempotent on the backend
 (the same run and seq twice is a 200 no-op), a chunk whose answer was lost is simply sent
 again: delivery is exactly-once. Retry policy: network errors, 5xx and 429 are retried after
-``min(max_delay_s, base_delay_s * 2**attempt)``; any other 4xx marks the item ``rejected``
-in the journal with the reason (never retried unchanged). The control loop never waits for
-the uploader: they share only the journal.
+``min(max_delay_s, base_delay_s * 2**attempt)``, or after the answer's ``Retry-After`` if that
+is longer (a busy server's 503; still capped at ``max_delay_s``); any other 4xx marks the
+item ``rejected`` in the journal with the reason (never retried unchanged). The control loop
+never waits for the uploader: they share only the journal.
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ class Uploader:
         self.delays_s: list[float] = []
         self.compat_causes = True
         self._attempt = 0
+        self._retry_after_s: float | None = None
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -99,6 +101,9 @@ class Uploader:
                 self._wake.clear()
             elif outcome == "retry":
                 delay = backoff_delay_s(self._attempt, self.base_delay_s, self.max_delay_s)
+                if self._retry_after_s is not None:  # the server said when: not sooner
+                    delay = min(self.max_delay_s, max(delay, self._retry_after_s))
+                    self._retry_after_s = None
                 self._attempt += 1
                 self.delays_s.append(delay)
                 self._stop.wait(delay)
@@ -150,6 +155,7 @@ class Uploader:
             return "sent"
         if resp.retryable:
             log.info("%s: %s, will retry", what, resp.detail())
+            self._retry_after_s = resp.retry_after_s
             return "retry"
         log.error("%s rejected by the backend: %s", what, resp.detail())
         mark("rejected", resp.detail())

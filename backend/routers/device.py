@@ -14,6 +14,7 @@ from starlette.concurrency import run_in_threadpool
 
 from backend import audit
 from backend import metrics as prom
+from backend.admission import release_slot
 from backend.auth import DevicePrincipal
 from backend.dbdeps import DbSession
 from backend.deps import DeviceRunDep, audit_access
@@ -113,12 +114,14 @@ async def next_run(principal: DevicePrincipal, db: DbSession, request: Request,
     assert principal.device is not None
     device_id, actor = principal.device.id, principal.actor()
     await run_in_threadpool(db.close)  # hold no connection while waiting
+    release_slot(request)  # nor one of the process's request slots
     deadline = time.monotonic() + wait_s
     with _poll_slot(request, device_id, "next"):
         async with request.app.state.notifier.listen(device_topic(device_id)) as woke:
             while True:
                 woke.clear()  # before the read: a notification during it wakes the next wait
-                plan = await run_in_threadpool(_claim, request, device_id, actor)
+                plan = await request.app.state.poll_reads.run(_claim, request, device_id,
+                                                              actor)
                 if plan is not None:
                     return plan
                 remaining = deadline - time.monotonic()
@@ -209,11 +212,12 @@ async def commands(run: DeviceRunDep, principal: DevicePrincipal, db: DbSession,
     run_id, device_id = run.id, principal.device.id
     with _poll_slot(request, device_id, "commands"):
         await run_in_threadpool(_renew_and_close, db, run)
+        release_slot(request)  # a waiting poll holds no connection and no request slot
         deadline = time.monotonic() + wait_s
         async with request.app.state.notifier.listen(run_topic(run_id)) as woke:
             while True:
                 woke.clear()  # before the read: a notification during it wakes the next wait
-                command = await run_in_threadpool(_command, request, run_id)
+                command = await request.app.state.poll_reads.run(_command, request, run_id)
                 remaining = deadline - time.monotonic()
                 if command["stop"] or remaining <= 0:
                     if command["stop"]:  # the page learns at once that the device has the stop

@@ -10,7 +10,6 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, BackgroundTasks, Query, Request, Response
 from fastapi.responses import StreamingResponse
-from starlette.concurrency import run_in_threadpool
 
 from backend.auth import AdminPrincipal, UserPrincipal
 from backend.dbdeps import DbSession
@@ -156,7 +155,7 @@ def live(run: RunDep, principal: UserPrincipal, db: DbSession,
                     event = await asyncio.wait_for(queue.get(), LIVE_POLL_S)
                 except TimeoutError:
                     waited += LIVE_POLL_S
-                    now = await run_in_threadpool(_run_status, request, run_id)
+                    now = await request.app.state.poll_reads.run(_run_status, request, run_id)
                     if now["status"] in runs.TERMINAL:
                         yield sse("status", now)
                         return

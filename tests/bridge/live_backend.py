@@ -34,8 +34,10 @@ EMPIRICAL_GAINS = paper.gains_dict(paper.empirical_gains(1))
 class LiveBackend:
     """A backend process and the handles a test needs (device token, run planning, reads)."""
 
-    def __init__(self, tmp_path: Path, db_url: str | None = None) -> None:
+    def __init__(self, tmp_path: Path, db_url: str | None = None,
+                 extra_env: dict[str, str] | None = None) -> None:
         self.tmp_path = tmp_path
+        self.extra_env = dict(extra_env or {})
         self.db_url = db_url or f"sqlite:///{tmp_path / 'backend.sqlite3'}"
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
@@ -66,7 +68,8 @@ class LiveBackend:
     def env(self) -> dict[str, str]:
         """Environment of the backend process."""
         return {**os.environ, "DATABASE_URL": self.db_url, "SECRET_KEY": "bridge-tests",
-                "NMES_DATA_DIR": str(self.tmp_path), "PYTHONPATH": str(REPO_ROOT)}
+                "NMES_DATA_DIR": str(self.tmp_path), "PYTHONPATH": str(REPO_ROOT),
+                **self.extra_env}
 
     def start(self) -> None:
         """Start uvicorn and wait until it answers."""

@@ -1,0 +1,174 @@
+"""Load shedding: how many requests one API process handles at once, and 503 beyond.
+
+Every request except static files and ``/healthz`` takes one of ``NMES_MAX_REQUESTS`` slots
+of its process before it runs (a pure ASGI middleware, :class:`LoadShedding`). A request that
+finds none free waits in line (first come, first served) up to ``NMES_REQUEST_QUEUE_S``; then,
+or at once when the line is as long as the slots, it is answered ``503`` with ``Retry-After``
+and nothing is changed: the device API's calls are idempotent and the bridge retries a 503.
+A slot is given back when the answer starts (a live stream gives it back when its first
+bytes go out) or when a long poll starts to wait (:func:`release_slot`): a waiting poll holds
+neither a slot nor a database connection. The long polls' database reads while they wait
+share ``POLL_READ_SLOTS`` slots of their own (:class:`PollReads`).
+
+The database pool is sized from these numbers (``backend.settings.Settings.db_pool_size``):
+every admitted request can have its connection at once, so a request never waits for the pool
+and the server never answers 500 for want of a connection.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import json
+from collections.abc import Awaitable, Callable, MutableMapping
+from typing import Any, TypeVar
+
+from starlette.concurrency import run_in_threadpool
+from starlette.requests import Request
+
+from backend import metrics as prom
+from backend.settings import POLL_READ_SLOTS
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+T = TypeVar("T")
+
+RETRY_AFTER_S = 1
+"""The ``Retry-After`` of a shed request (s): about the time a line of requests takes."""
+EXEMPT_PREFIXES = ("/healthz", "/static/", "/vendor/", "/favicon")
+"""Paths that touch no database and are never shed."""
+_RELEASE = "nmes_release_slot"
+
+
+class Admission:
+    """``max_requests`` slots, a first-come-first-served line of at most as many waiters.
+
+    Used from the event loop only (not thread-safe, needs no lock).
+
+    Parameters
+    ----------
+    max_requests : requests handled at once.
+    queue_s : the longest wait in line for a slot (s); 0: no line, shed at once.
+    """
+
+    def __init__(self, max_requests: int, queue_s: float) -> None:
+        self.max_requests = max_requests
+        self.queue_s = queue_s
+        self.in_flight = 0
+        self._line: collections.deque[asyncio.Future[None]] = collections.deque()
+
+    @property
+    def waiting(self) -> int:
+        """Requests in line now."""
+        return sum(not f.done() for f in self._line)
+
+    async def acquire(self) -> bool:
+        """Take a slot (True), or give up (False) after ``queue_s`` or on a full line."""
+        if self.in_flight < self.max_requests and not self.waiting:
+            self.in_flight += 1
+            return True
+        if self.queue_s <= 0 or self.waiting >= self.max_requests:
+            return False
+        slot: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self._line.append(slot)
+        try:
+            await asyncio.wait({slot}, timeout=self.queue_s)
+        except asyncio.CancelledError:
+            self._give_up(slot)
+            raise
+        if slot.done() and not slot.cancelled():
+            return True  # handed over by release(): in_flight already counts it
+        self._give_up(slot)
+        return False
+
+    def _give_up(self, slot: asyncio.Future[None]) -> None:
+        if slot.done() and not slot.cancelled():
+            self.release()  # handed over just as the wait ended: pass it on
+            return
+        slot.cancel()
+        with contextlib.suppress(ValueError):
+            self._line.remove(slot)
+
+    def release(self) -> None:
+        """Give a slot back: to the first waiter in line, else to the pool of free slots."""
+        while self._line:
+            slot = self._line.popleft()
+            if not slot.done():
+                slot.set_result(None)
+                return
+        self.in_flight -= 1
+
+
+def busy_body(max_requests: int) -> bytes:
+    """The JSON of a shed request's 503."""
+    return json.dumps({"detail": f"the server is busy (all {max_requests} request slots of "
+                                 "this process in use): nothing was changed, retry after "
+                                 f"{RETRY_AFTER_S} s",
+                       "retry_after_s": RETRY_AFTER_S}).encode()
+
+
+async def send_busy(send: Send, body: bytes) -> None:
+    """Answer 503 with ``Retry-After`` (pure ASGI)."""
+    await send({"type": "http.response.start", "status": 503, "headers": [
+        (b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+        (b"retry-after", str(RETRY_AFTER_S).encode())]})
+    await send({"type": "http.response.body", "body": body})
+
+
+class LoadShedding:
+    """The ASGI middleware of :class:`Admission` (see the module docstring)."""
+
+    def __init__(self, app: ASGIApp, admission: Admission) -> None:
+        self.app = app
+        self.admission = admission
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["path"].startswith(EXEMPT_PREFIXES):
+            await self.app(scope, receive, send)
+            return
+        if not await self.admission.acquire():
+            prom.REQUESTS_SHED.inc()
+            await send_busy(send, busy_body(self.admission.max_requests))
+            return
+        held = True
+
+        def release() -> None:
+            nonlocal held
+            if held:
+                held = False
+                self.admission.release()
+
+        scope.setdefault("state", {})[_RELEASE] = release
+
+        async def send_and_release(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                release()
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_and_release)
+        finally:
+            release()
+
+
+def release_slot(request: Request) -> None:
+    """Give this request's slot back now (a long poll about to wait; idempotent)."""
+    release = request.scope.get("state", {}).get(_RELEASE)
+    if callable(release):
+        release()
+
+
+class PollReads:
+    """At most :data:`POLL_READ_SLOTS` database reads of waiting long polls at once."""
+
+    def __init__(self, slots: int = POLL_READ_SLOTS) -> None:
+        self._slots = asyncio.Semaphore(slots)
+
+    async def run(self, fn: Callable[..., T], *args: Any) -> T:
+        """``fn(*args)`` in the thread pool, once a slot is free."""
+        async with self._slots:
+            return await run_in_threadpool(fn, *args)

@@ -1,0 +1,76 @@
+"""The bridge's uploader against a real backend that sheds load (503 + Retry-After): it waits
+as told, retries, and delivers every journaled sample once (uvicorn subprocess, SQLite)."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from bridge.client import BackendClient, retry_after_s
+from bridge.journal import Journal
+from bridge.uploader import Uploader
+from tests.api.test_load_shedding import (
+    audit_log_locked,
+    bridge_chunk,
+    device_client,
+    start_run,
+    wait_until_busy,
+)
+from tests.bridge.live_backend import LiveBackend
+
+N_CHUNKS = 6
+
+
+def test_retry_after_header_values() -> None:
+    assert [retry_after_s(v) for v in ("1", " 2.5 ", None, "Wed, 21 Oct 2026 07:28:00 GMT",
+                                       "-1", "inf")] == [1.0, 2.5, None, None, None, None]
+
+
+def test_uploader_waits_out_a_busy_server_and_loses_no_sample(tmp_path: Path) -> None:
+    backend = LiveBackend(tmp_path, extra_env={"NMES_MAX_REQUESTS": "1",
+                                               "NMES_REQUEST_QUEUE_S": "0"})
+    backend.start()
+    journal = Journal(tmp_path / "journal.sqlite3")
+    client = BackendClient(backend.url, backend.token)
+    uploader = Uploader(journal, client, base_delay_s=0.05, max_delay_s=5.0)
+    try:
+        with device_client(backend) as device:
+            rid = start_run(backend, device)
+            journal.open_run(rid, {"run_id": rid})
+            for seq in range(N_CHUNKS):
+                journal.add_chunk(rid, seq, bridge_chunk(seq))
+            journal.finish_run(rid, {"status": "completed", "n_chunks": N_CHUNKS,
+                                     "n_samples": N_CHUNKS * 100})
+            blocked: list[httpx.Response] = []
+            with audit_log_locked(backend.db_url):
+                # the server's one request slot is held by a read that waits for the lock
+                holder = threading.Thread(target=lambda: blocked.append(
+                    device.get(f"/runs/{rid}")))
+                holder.start()
+                wait_until_busy(backend)
+                uploader.start()
+                for _ in range(400):  # until the uploader was told to wait and waited
+                    if any(d >= 1.0 for d in uploader.delays_s):
+                        break
+                    threading.Event().wait(0.05)
+                assert journal.pending_count() == N_CHUNKS + 1  # nothing delivered yet
+            holder.join(60)
+            assert uploader.drain(60.0), "the uploader did not drain the journal"
+        assert [r.status_code for r in blocked] == [200]
+        # the first backoff is 0.05 s: a wait of >= 1 s is the server's Retry-After
+        assert max(uploader.delays_s) >= 1.0
+        state = journal.run_state(rid)
+        assert state is not None
+        assert state["chunks"] == {"sent": N_CHUNKS} and state["finish_state"] == "sent"
+        t = backend.samples_t_s(rid)
+        expected = np.concatenate([bridge_chunk(seq)["t_s"] for seq in range(N_CHUNKS)])
+        np.testing.assert_array_equal(t, expected)
+        assert backend.run(rid)["status"] == "completed"
+    finally:
+        uploader.stop()
+        client.close()
+        journal.close()
+        backend.close()
