@@ -26,12 +26,13 @@ from sqlalchemy.orm import Session
 from backend import audit
 from backend.errors import InvalidError
 from backend.models import ModelVersion, TuningRecord
-from backend.services import jobs, modeling
+from backend.services import evidence, jobs, modeling
 from nmes import pipeline
+from nmes.bayes.platform import SessionProposal, session_proposal
 from nmes.identification import IdentificationConfig
 from nmes.identification.ensemble import ENSEMBLE_MEMBERS, ModelEnsemble, supports_ensemble
 from nmes.identification.training import WARM_START_EPOCHS
-from nmes.tuning import IgaSettings, preset_settings
+from nmes.tuning import IgaSettings, TuningResult, preset_settings
 
 T = TypeVar("T")
 ProgressFn = Callable[[int, float], None]
@@ -106,13 +107,16 @@ def run_job(runner: JobRunner, spec: JobSpec) -> dict[str, Any]:
     """
     if spec.kind == "train_model":
         return {"model_version_id": _train_step(runner, spec)}
+    loaded: dict[str, Any] = {}  # the evidence runs, loaded once for both references
     if spec.kind == "tune_gains":
         mv_id = int(spec.params["model_version_id"])
-        ids = {ref: _tune_step(runner, spec, ref, mv_id) for ref in spec.params["references"]}
+        ids = {ref: _tune_step(runner, spec, ref, mv_id, loaded)
+               for ref in spec.params["references"]}
         return {"model_version_id": mv_id, "tuning_result_ids": ids}
     if spec.kind == "prepare_next_session":
         mv_id = _train_step(runner, spec)
-        ids = {ref: _tune_step(runner, spec, ref, mv_id) for ref in spec.params["references"]}
+        ids = {ref: _tune_step(runner, spec, ref, mv_id, loaded)
+               for ref in spec.params["references"]}
         return {"model_version_id": mv_id, "tuning_result_ids": ids,
                 "target": spec.params["target"]}
     raise InvalidError(f"job kind {spec.kind!r} is not run by the workers")
@@ -145,7 +149,8 @@ def _train_step(runner: JobRunner, spec: JobSpec) -> int:
     return mv.id
 
 
-def _tune_step(runner: JobRunner, spec: JobSpec, reference: str, model_version_id: int) -> int:
+def _tune_step(runner: JobRunner, spec: JobSpec, reference: str, model_version_id: int,
+               loaded: dict[str, Any]) -> int:
     p = spec.params
     done = runner.read(lambda db: _tuning_of_job(db, spec.id, reference))
     if done is not None:
@@ -154,12 +159,17 @@ def _tune_step(runner: JobRunner, spec: JobSpec, reference: str, model_version_i
     settings = IgaSettings(**p["iga"]) if p.get("iga") else preset_settings(p["preset"])
     runner.phase("tuning", reference=reference,
                  generations=settings.restarts * (settings.generations + settings.cga_generations))
+    ensemble = ModelEnsemble.from_bytes(weights)
+    seed = pipeline.pipeline_seeds(int(p["seed"])).tune[reference]
     result = pipeline.rank_gains(
-        ModelEnsemble.from_bytes(weights), reference=reference, condition=p["condition"],
+        ensemble, reference=reference, condition=p["condition"],
         rho_min_us=float(p["pw0_us"]), pw_upper_us=float(p["pw_upper_us"]), preset=settings,
-        seed=pipeline.pipeline_seeds(int(p["seed"])).tune[reference],
-        progress=runner.tuning_progress(reference))
+        seed=seed, progress=runner.tuning_progress(reference))
     candidates, stored_settings = modeling.tuning_json(result)
+    proposal = _propose_step(runner, spec, reference, ensemble, result, seed, loaded)
+    if proposal is not None:
+        candidates, stored_settings = modeling.with_proposal(candidates, stored_settings,
+                                                             proposal)
     stored_settings.update({"preset": p["preset"], "model_version_id": model_version_id,
                             "target": p["target"], "pw0_us": p["pw0_us"],
                             "pw_upper_us": p["pw_upper_us"]})
@@ -169,6 +179,29 @@ def _tune_step(runner: JobRunner, spec: JobSpec, reference: str, model_version_i
         reference=reference, candidates=candidates, settings=stored_settings,
         model_version_id=model_version_id, job_id=spec.id, actor=_actor(runner)))
     return tr.id
+
+
+def _propose_step(runner: JobRunner, spec: JobSpec, reference: str, ensemble: ModelEnsemble,
+                  result: TuningResult, seed: int, loaded: dict[str, Any]
+                  ) -> SessionProposal | None:
+    """The Bayesian optimiser's proposal beside the IGA's candidates (docs/bayes.md), from the
+    runs the job names (``params["bayes"]``; a job queued without them proposes nothing)."""
+    p, b = spec.params, spec.params.get("bayes")
+    if not b:
+        return None
+    runner.phase("proposing", reference=reference, own_runs=len(b["own_run_ids"]),
+                 population_runs=len(b["population_run_ids"]))
+    if "runs" not in loaded:
+        loaded["runs"] = runner.read(lambda db: evidence.load_evidence(
+            db, patient_id=spec.patient_id, own_ids=b["own_run_ids"],
+            population_ids=b["population_run_ids"]))
+    own, population = loaded["runs"]
+    return session_proposal(
+        ensemble.narx, reference=reference, condition=p["condition"],
+        pw0_us=float(p["pw0_us"]), pw_upper_us=float(p["pw_upper_us"]),
+        session_index=int(b["session_index"]), own=own, population=population,
+        model_candidates=[c.gains.as_tuple() for c in result.candidates], box=result.box,
+        seed=seed)
 
 
 def _model_of_job(db: Session, job_id: int | None) -> int | None:

@@ -2,6 +2,11 @@
 
 Only complete runs (``Run.complete``: reached their planned duration, see docs/ui.md) count in
 the tables and the means; the incomplete ones are listed apart with their stop cause in words.
+
+:func:`learning_view` is what the Bayesian optimiser learns from (docs/bayes.md): every
+controlled run's gains and outcome over the sessions (the proposal's runs marked), and the
+learning curve per reference: per session the RMSE of the tuned and the empirical run, the
+best so far, and what the optimiser expected of the gains it proposed for that session.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from sqlalchemy.orm import Session
 
 from backend.models import Clinic, Patient, Run, TherapySession, TuningRecord
 from backend.services import modeling, sessions
+from backend.services.modeling import PROPOSAL_SOURCE
 from backend.services.pages import run_view
 from backend.states import RUN_FINISHED
 
@@ -100,6 +106,70 @@ def simulated_traces(run_list: Sequence[Run],
     return out
 
 
+GAIN_KEYS = ("alpha1", "alpha2", "ks", "beta")
+
+
+def _gain_origin(run: Run, by_id: dict[int, TuningRecord]) -> str:
+    """"empirical", "proposal" (the optimiser's gains were chosen) or "tuned" (the IGA's)."""
+    if run.role != "tuned":
+        return str(run.role)
+    tr = by_id.get(run.tuning_result_id or 0)
+    if tr is not None and tr.chosen_index is not None and tr.chosen_index < len(tr.candidates) \
+            and tr.candidates[tr.chosen_index].get("source") == PROPOSAL_SOURCE:
+        return "proposal"
+    return "tuned"
+
+
+def learning_view(session_list: Sequence[TherapySession], run_list: Sequence[Run],
+                  tunings: Sequence[TuningRecord]) -> dict[str, Any]:
+    """Per reference: ``tried`` (every finished controlled run with its gains: session,
+    gains, RMSE (None = NC), origin, complete, stop cause) and ``curve`` (per session: the
+    counted tuned and empirical RMSE, the best RMSE so far, and the expected RMSE with its 90 %
+    interval of the proposal prepared for that session, if any)."""
+    numbers = {s.id: s.number for s in session_list}
+    by_id = {t.id: t for t in tunings}
+    out: dict[str, Any] = {}
+    for ref in REFERENCES:
+        tried: list[dict[str, Any]] = []
+        for r in run_list:
+            if r.kind not in ("controlled", "imported") or r.reference != ref \
+                    or r.role not in SOURCES or r.voided_at is not None \
+                    or r.status not in RUN_FINISHED or r.alpha1 is None:
+                continue
+            tried.append({"run_id": r.id, "session": numbers.get(r.session_id or 0),
+                          "gains": dict(zip(GAIN_KEYS, (r.alpha1, r.alpha2, r.ks, r.beta),
+                                            strict=True)),
+                          "rmse_deg": (r.metrics or {}).get("rmse_deg"),
+                          "origin": _gain_origin(r, by_id), "complete": r.complete,
+                          "stop_cause": r.stop_cause})
+        curve: dict[str, list[Any]] = {"sessions": [], "tuned": [], "empirical": [],
+                                       "best_so_far": [], "expected": [], "expected_lo": [],
+                                       "expected_hi": []}
+        best: float | None = None
+        for s in session_list:
+            mine = [r for r in run_list if r.session_id == s.id]
+            cells = {src: _cell(counted_run(mine, ref, src))["rmse"] for src in SOURCES}
+            done: list[float] = [float(t["rmse_deg"]) for t in tried
+                                 if t["session"] == s.number and t["complete"]
+                                 and t["rmse_deg"] is not None]
+            if done:
+                best = min([*done, *([best] if best is not None else [])])
+            prop = next(((t.settings.get("bayes") or {}).get("proposal")
+                         for t in reversed(tunings) if t.session_id == s.id
+                         and t.reference == ref and (t.settings.get("bayes") or {}).get(
+                             "proposal")), None)
+            interval = (prop or {}).get("rmse_interval_deg") or [None, None]
+            curve["sessions"].append(f"S{s.number}")
+            curve["tuned"].append(cells["tuned"])
+            curve["empirical"].append(cells["empirical"])
+            curve["best_so_far"].append(best)
+            curve["expected"].append((prop or {}).get("expected_rmse_deg"))
+            curve["expected_lo"].append(interval[0])
+            curve["expected_hi"].append(interval[1])
+        out[ref] = {"tried": tried, "curve": curve}
+    return out
+
+
 def history_page(db: Session, *, patient: Patient) -> dict[str, Any]:
     """Per-patient history: the paper's tables, RMSE bar plots and every run's plot."""
     session_list = sessions.list_sessions(db, patient_id=patient.id)
@@ -119,6 +189,7 @@ def history_page(db: Session, *, patient: Patient) -> dict[str, Any]:
     return {"patient": patient, "sessions": session_list, "tables": tables, "models": models,
             "lineage": {mv.id: modeling.model_lineage(db, model_id=mv.id) for mv in models},
             "bars": bars, "runs": shown,
+            "learning": learning_view(session_list, run_list, tunings),
             "incomplete": [r for r in shown if r["kind"] in ("controlled", "imported")
                            and not r["complete"]],
             "simulated": simulated_traces(run_list, tunings),

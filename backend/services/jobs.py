@@ -8,11 +8,13 @@ Three job kinds (``Job.kind``):
 ``tune_gains``
     run the IGA on a stored model for one or both references of a session.
 ``prepare_next_session``
-    both in a row: train, then tune both references. The first-session path (``target
-    "current"``) starts when the identification run is stored and tunes for that session with
-    the paper's first-session settings; the later-session path (``target "next"``) starts when a
-    session is closed and tunes, with the later-session settings, for the patient's next
-    session.
+    both in a row: train, then tune both references, and propose the Bayesian optimiser's
+    gains beside the IGA's (``params["bayes"]``: the patient's stored controlled runs and the
+    clinic's population, :mod:`backend.services.evidence`; docs/bayes.md). The first-session
+    path (``target "current"``) starts when the identification run is stored and tunes for that
+    session with the paper's first-session settings; the later-session path (``target
+    "next"``) starts when a session is closed and tunes, with the later-session settings, for
+    the patient's next session.
 
 A job's parameters are completed when it is queued (the exact run ids, the identification
 configuration, one seed, rho_min and the upper bound), so the row says everything the worker
@@ -38,7 +40,7 @@ from sqlalchemy.orm import Session
 from backend import job_queue
 from backend.errors import InvalidError
 from backend.models import Job, ModelVersion, Patient, Run, RunChunk, TherapySession, utcnow
-from backend.services import modeling, runs
+from backend.services import evidence, modeling, runs
 from backend.services import recording_store as store
 from backend.settings import Settings
 from nmes.identification.config import IdentificationConfig, resolve_config
@@ -268,7 +270,8 @@ def _tuning_params(db: Session, *, session: TherapySession, params: dict[str, An
     return {"references": _references(params), "model_version_id": mv.id,
             **_iga_params(params, default), "target": target,
             "pw0_us": rho[0], "pw_upper_us": rho[1], "condition": session.patient.condition,
-            "seed": int(seed) if seed is not None else _default_seed(session.id, mv.id)}
+            "seed": int(seed) if seed is not None else _default_seed(session.id, mv.id),
+            "bayes": evidence.evidence_params(db, session=session, target=target)}
 
 
 def _prepare_params(db: Session, *, session: TherapySession,
@@ -283,6 +286,8 @@ def _prepare_params(db: Session, *, session: TherapySession,
                  **_iga_params(params, FIRST_SESSION if target == "current" else LATER_SESSION),
                  "condition": session.patient.condition,
                  "pw0_us": rho[0] if rho else None, "pw_upper_us": rho[1] if rho else None})
+    if refs:
+        full["bayes"] = evidence.evidence_params(db, session=session, target=target)
     return full
 
 

@@ -33,6 +33,7 @@ from backend.states import JOB_FINAL, SESSION_STEPS, SessionState
 from nmes.control import RiseGains
 
 if TYPE_CHECKING:
+    from nmes.bayes.platform import SessionProposal
     from nmes.identification.ensemble import ModelEnsemble
     from nmes.identification.model import TrainedModel
     from nmes.tuning import TuningResult
@@ -247,6 +248,43 @@ def tuning_json(result: TuningResult, *, trajectory_dt_s: float = TRAJECTORY_DT_
                      "ref_deg": _rounded(result.ref_deg[::step]),
                      "trajectory_dt_s": step * ts_s})
     return candidates, json_safe(settings)
+
+
+PROPOSAL_SOURCE = "bayes"
+"""``source`` of the candidate that is the Bayesian optimiser's proposal (after the IGA's)."""
+
+
+def with_proposal(candidates: list[dict[str, Any]], settings: dict[str, Any],
+                  proposal: SessionProposal) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """The IGA's (candidates, settings) of :func:`tuning_json` with the optimiser's proposal.
+
+    The proposal is appended as one more candidate (``source`` :data:`PROPOSAL_SOURCE`, its
+    simulated response decimated as the IGA's), so the clinician chooses it the same way;
+    ``settings["bayes"]`` holds the proposal and the model's best as the GPs judge them,
+    ``proposal_index``, ``model_best_index`` (0, the IGA's best) and ``default_index``, the
+    candidate the page preselects (docs/bayes.md, "In the platform").
+    """
+    out = list(candidates)
+    bayes: dict[str, Any] = {**proposal.to_dict(), "model_best_index": 0,
+                             "proposal_index": None, "default_index": 0}
+    if proposal.proposal is not None:
+        g = proposal.proposal.gains.as_tuple()
+        cand: dict[str, Any] = {
+            "gains": dict(zip(("alpha1", "alpha2", "ks", "beta"), g, strict=True)),
+            "source": PROPOSAL_SOURCE, "expected_rmse_deg": proposal.proposal.expected_rmse_deg}
+        t, angle = proposal.response_t_s, proposal.response_angle_deg
+        pw = proposal.response_pw_us
+        if t is not None and angle is not None and pw is not None and len(t) > 1:
+            step = max(1, round(float(settings.get("trajectory_dt_s") or TRAJECTORY_DT_S)
+                                / float(t[1] - t[0])))
+            if len(angle[::step]) == len(settings.get("t_s") or []):
+                cand["response"] = {"angle_deg": _rounded(angle[::step]),
+                                    "pw_us": _rounded(pw[::step])}
+        out.append(json_safe(cand))
+        bayes["proposal_index"] = len(out) - 1
+        if proposal.default_is_proposal:
+            bayes["default_index"] = len(out) - 1
+    return out, {**settings, "bayes": json_safe(bayes)}
 
 
 def store_tuning(db: Session, *, patient_id: int, session_id: int | None, target: str,

@@ -31,7 +31,13 @@ from backend.services import accounts, modeling, patients, sessions
 from backend.services import recording_store as store
 from backend.services import runs as runs_service
 from backend.services.run_text import stop_causes_json, stop_text
-from backend.services.tuning_view import IN_BAND_FRACTION, candidate_views, model_warnings
+from backend.services.tuning_view import (
+    IN_BAND_FRACTION,
+    candidate_views,
+    model_warnings,
+    preselected_index,
+    proposal_view,
+)
 from backend.states import RUN_ACTIVE, RUN_FINISHED, page_vocabulary
 from nmes import paper
 from nmes.control import STIMULATOR_PW_LIMIT_US
@@ -192,8 +198,9 @@ def _tuning_view(db: Session, session: TherapySession) -> list[dict[str, Any]]:
     for tr in modeling.list_tuning_results(db, session_id=session.id):
         latest[tr.reference] = tr
     return [{"id": tr.id, "reference": tr.reference, "candidates": tr.candidates,
-             "shown": candidate_views(tr),
-             "chosen_index": tr.chosen_index, "settings": tr.settings,
+             "shown": candidate_views(tr), "proposal": proposal_view(tr),
+             "preselected": preselected_index(tr), "chosen_index": tr.chosen_index,
+             "settings": tr.settings,
              "model_version_id": tr.model_version_id, "created_at": tr.created_at}
             for _, tr in sorted(latest.items())]
 

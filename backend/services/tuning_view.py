@@ -13,6 +13,10 @@
   at most :data:`MAX_SHOWN` distinct candidates are shown (best first).
 - Per-candidate uncertainty (``cost_std``, ``spread_deg``, ``uncertain``: the ensemble's
   disagreement) is shown where the tuner stored it.
+- The Bayesian optimiser's proposal (a candidate of ``source`` "bayes", after the IGA's) is not
+  one of the ranked candidates: :func:`proposal_view` shows it beside the model's best, each
+  with its expected RMSE, 90 % interval and how many of the patient's runs it rests on, and
+  says which one is preselected (:func:`preselected_index`, docs/bayes.md).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from backend.models import ModelVersion, TuningRecord
+from backend.services.modeling import PROPOSAL_SOURCE
 from nmes.metrics import TRACKING_BAND_DEG, tec_s
 from nmes.paper import GAIN_NAMES, TUNED_GAIN_RANGES
 from nmes.references import TRANSIENT_S
@@ -77,6 +82,8 @@ def candidate_views(tr: TuningRecord) -> list[dict[str, Any]]:
     """
     shown: list[dict[str, Any]] = []
     for i, c in enumerate(tr.candidates):
+        if c.get("source") == PROPOSAL_SOURCE:  # shown apart (proposal_view)
+            continue
         gains = c.get("gains") or {}
         twin = next((v for v in shown if _distance(v["gains"], gains) < DUPLICATE_DISTANCE),
                     None)
@@ -92,11 +99,70 @@ def candidate_views(tr: TuningRecord) -> list[dict[str, Any]]:
         view["shown_cost"] = cost if view["tracks"] and cost is not None \
             and cost < NON_TRACKING_COST else None
         shown.append(view)
-    if tr.chosen_index is not None and all(v["index"] != tr.chosen_index for v in shown):
+    if tr.chosen_index is not None and all(v["index"] != tr.chosen_index for v in shown) \
+            and tr.candidates[tr.chosen_index].get("source") != PROPOSAL_SOURCE:
         c = tr.candidates[tr.chosen_index]  # the chosen one is always on the page
         shown.append({**c, "index": tr.chosen_index, "merged": 0, "shown_cost": None,
                       **model_tracking(c, tr.settings, tr.reference)})
     return shown
+
+
+def preselected_index(tr: TuningRecord) -> int:
+    """The candidate the page checks: the chosen one, else the optimiser's default (the
+    proposal when it rests on this patient's safe runs), else the IGA's best."""
+    if tr.chosen_index is not None:
+        return tr.chosen_index
+    default = (tr.settings.get("bayes") or {}).get("default_index")
+    if isinstance(default, int) and 0 <= default < len(tr.candidates):
+        return default
+    return 0
+
+
+def proposal_view(tr: TuningRecord) -> dict[str, Any] | None:
+    """The optimiser's proposal and the model's best, as the GPs judge them, or None.
+
+    Returns ``status`` ("proposed" | "no_safe_run"), ``rows`` (the proposal, when there is
+    one, then the model's best: ``label``, ``index``, ``gains``, ``expected_rmse_deg``,
+    ``rmse_interval_deg``, ``model_rmse_deg``, ``p_nc``, ``p_saturation``, ``runs_near``,
+    ``safe``, ``preselected``), the runs it rests on (``own_runs``, ``own_ignored``,
+    ``population_runs``, ``population_patients``) and ``default_reason``.
+    """
+    b = tr.settings.get("bayes")
+    if not b:
+        return None
+    picked = preselected_index(tr)
+    rows: list[dict[str, Any]] = []
+    prop, best = b.get("proposal"), b.get("model_best")
+    i_prop = b.get("proposal_index")
+    if prop and isinstance(i_prop, int) and i_prop < len(tr.candidates):
+        c = tr.candidates[i_prop]
+        p_max = float((prop.get("settings") or {}).get("p_unsafe_max", 0.0))
+        safe = (prop.get("p_nc") is not None and prop.get("p_saturation") is not None
+                and prop["p_nc"] <= p_max and prop["p_saturation"] <= p_max)
+        # the simulated response's tracking first: the GPs' numbers (the ensemble's
+        # prediction over the whole run as model_rmse_deg) are what the row shows
+        rows.append({**model_tracking(c, tr.settings, tr.reference),
+                     "label": "Proposal (Bayesian optimiser)", "key": "proposal",
+                     "index": i_prop, "source": prop.get("source"), "safe": safe,
+                     **{k: prop.get(k) for k in ("gains", "expected_rmse_deg",
+                                                 "rmse_interval_deg", "model_rmse_deg",
+                                                 "p_nc", "p_saturation", "runs_near")},
+                     "response": c.get("response")})
+    i_best = int(b.get("model_best_index") or 0)
+    if best and i_best < len(tr.candidates):
+        rows.append({"label": "Model's best (IGA, rank #1)", "key": "model_best",
+                     "index": i_best, "source": "iga",
+                     **{k: best.get(k) for k in ("gains", "expected_rmse_deg",
+                                                 "rmse_interval_deg", "model_rmse_deg",
+                                                 "p_nc", "p_saturation", "runs_near",
+                                                 "safe")}})
+    for r in rows:
+        r["preselected"] = r["index"] == picked
+    return {"status": b.get("status"), "rows": rows, "default_reason": b.get("default_reason"),
+            "default_index_is_proposal": b.get("default_index") is not None
+            and b.get("default_index") == b.get("proposal_index"),
+            **{k: b.get(k) for k in ("own_runs", "own_ignored", "population_runs",
+                                     "population_patients", "session_index")}}
 
 
 def model_warnings(models: Sequence[ModelVersion]) -> list[str]:

@@ -7,6 +7,7 @@ See docs/bayes.md.
 """
 
 from nmes.bayes.optimiser import (
+    Assessment,
     ModelPrior,
     PriorFn,
     Proposal,
@@ -21,6 +22,7 @@ from nmes.bayes.optimiser import (
 from nmes.bayes.prior import model_prior, observation, run_fractions
 
 __all__ = [
+    "Assessment",
     "ModelPrior",
     "PriorFn",
     "Proposal",

@@ -41,6 +41,8 @@ RMSE_FLOOR_DEG, RMSE_CEIL_DEG = 0.5, 90.0
 """RMSEs (real or predicted) are clipped to this range before the log: a diverged simulation
 counts as 90 deg, not infinity."""
 RMSE_CENTRE = math.log(5.0)
+INTERVAL_Z = 1.645
+"""Half-width of the reported 90 % credible intervals, in posterior standard deviations."""
 FRACTION_CENTRE = 0.5
 
 RMSE_KERNEL = KernelParams(lengthscale=0.3, population_sd=0.3, patient_sd=0.3, offset_sd=0.3,
@@ -137,6 +139,44 @@ PriorFn = Callable[[FloatArray], ModelPrior]
 
 
 @dataclass(frozen=True)
+class Assessment:
+    """The fitted GPs' judgement of one given gain set (e.g. the model's best), next session.
+
+    Attributes
+    ----------
+    gains : the gain set assessed.
+    expected_rmse_deg : exp of the posterior mean of log RMSE (the median).
+    rmse_interval_deg : its 90 % credible interval (latent, without run-to-run noise).
+    model_rmse_deg : the model's own prediction (the prior).
+    p_nc, p_saturation : P(in-band fraction < ``in_band_min``), P(saturation > ``saturation_max``).
+    in_trust_region : within ``trust_radius`` of a gain set run safely on this patient (or, with
+        none yet, of the population's safe runs).
+    safe : in the trust region and both probabilities at most ``p_unsafe_max``.
+    runs_near : this patient's runs (any outcome) within ``trust_radius`` of the gains: how much
+        of the estimate rests on the patient's own evidence nearby rather than on the model.
+    """
+
+    gains: RiseGains
+    expected_rmse_deg: float
+    rmse_interval_deg: tuple[float, float]
+    model_rmse_deg: float
+    p_nc: float
+    p_saturation: float
+    in_trust_region: bool
+    safe: bool
+    runs_near: int
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        return {"gains": dict(zip(GAIN_NAMES, self.gains.as_tuple(), strict=True)),
+                "expected_rmse_deg": self.expected_rmse_deg,
+                "rmse_interval_deg": list(self.rmse_interval_deg),
+                "model_rmse_deg": self.model_rmse_deg, "p_nc": self.p_nc,
+                "p_saturation": self.p_saturation, "in_trust_region": self.in_trust_region,
+                "safe": self.safe, "runs_near": self.runs_near}
+
+
+@dataclass(frozen=True)
 class Proposal:
     """The optimiser's gain set for the next run, and what it rests on.
 
@@ -144,6 +184,10 @@ class Proposal:
     "best_observed" (no safe candidate improved: the best safe run's gains again).
     ``expected_rmse_deg`` is exp of the posterior mean of log RMSE (the median),
     ``rmse_interval_deg`` its 90 % credible interval (latent, without run-to-run noise).
+    ``runs_near`` counts this patient's runs within the trust radius of the gains;
+    ``centred_on_own`` says whether the trust region is centred on this patient's safe runs
+    (False: on the population's, a cold start); ``assessments`` judges the gain sets passed as
+    ``assess`` (same GPs, same session).
     """
 
     gains: RiseGains
@@ -160,6 +204,9 @@ class Proposal:
     safe_candidates: int
     elapsed_s: float
     settings: dict[str, Any] = field(default_factory=dict)
+    runs_near: int = 0
+    centred_on_own: bool = True
+    assessments: tuple[Assessment, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict."""
@@ -172,7 +219,9 @@ class Proposal:
             "expected_improvement": self.expected_improvement, "own_runs": self.own_runs,
             "population_runs": self.population_runs, "candidates": self.candidates,
             "safe_candidates": self.safe_candidates, "elapsed_s": self.elapsed_s,
-            "settings": self.settings,
+            "settings": self.settings, "runs_near": self.runs_near,
+            "centred_on_own": self.centred_on_own,
+            "assessments": [a.to_dict() for a in self.assessments],
         }
 
 
@@ -288,7 +337,7 @@ def propose(
     observations: Sequence[RunObservation], prior: PriorFn, *, session_index: int,
     box: GainBox = DEFAULT_BOX, population: Sequence[RunObservation] = (),
     safety: SafetySettings | None = None, model_candidates: npt.ArrayLike | None = None,
-    n_candidates: int = 384, seed: int = 0,
+    n_candidates: int = 384, seed: int = 0, assess: npt.ArrayLike | None = None,
 ) -> Proposal:
     """The next gain set for this patient and reference (module notes; docs/bayes.md).
 
@@ -306,6 +355,8 @@ def propose(
     n_candidates : random candidates of the first pass (a second pass adds n / 3 around the
         best 8).
     seed : the candidates' random draws.
+    assess : (k, 4) gain sets to judge with the same GPs (:class:`Assessment`, e.g. the
+        model's best), returned in ``Proposal.assessments`` in the same order.
 
     Raises
     ------
@@ -351,10 +402,14 @@ def propose(
         mu, sd, p_nc, p_sat = (at_src.rmse_mean[j], at_src.rmse_sd[j], at_src.p_nc[j],
                                at_src.p_sat[j])
         model_rmse, improvement = at_src.model_rmse_deg[j], 0.0
+    z_own = scale(np.array([o.gains for o in own]).reshape(-1, 4), box)
+    assessments = () if assess is None else _assess(
+        models, prior, np.asarray(assess, float).reshape(-1, 4), centres, z_own,
+        session_index, box, safety)
     return Proposal(
         gains=RiseGains(*(float(v) for v in gains)), source=source,
         expected_rmse_deg=math.exp(mu),
-        rmse_interval_deg=(math.exp(mu - 1.645 * sd), math.exp(mu + 1.645 * sd)),
+        rmse_interval_deg=_interval_deg(mu, sd),
         model_rmse_deg=float(model_rmse), p_nc=float(p_nc), p_saturation=float(p_sat),
         expected_improvement=float(improvement), own_runs=len(own), population_runs=len(pop),
         candidates=int(z.shape[0]), safe_candidates=int(np.sum(safe)),
@@ -363,7 +418,45 @@ def propose(
                   "saturation_max": safety.saturation_max,
                   "p_unsafe_max": safety.p_unsafe_max, "acquisition": "expected_improvement",
                   "lengthscale": models.rmse.params.lengthscale},
+        runs_near=_runs_near(scale(np.atleast_2d(gains), box), z_own, safety.trust_radius)[0],
+        centred_on_own=safe_src[0].patient == "", assessments=assessments,
     )
+
+
+def _interval_deg(mu: float, sd: float) -> tuple[float, float]:
+    """The 90 % credible interval of the RMSE (deg) of a log-RMSE posterior (mu, sd)."""
+    return math.exp(mu - INTERVAL_Z * sd), math.exp(mu + INTERVAL_Z * sd)
+
+
+def _runs_near(z: FloatArray, z_own: FloatArray, radius: float) -> list[int]:
+    """Per row of ``z``, the own runs within ``radius`` (L-infinity, box widths)."""
+    if z_own.shape[0] == 0:
+        return [0] * z.shape[0]
+    dist = np.max(np.abs(z[:, None, :] - z_own[None, :, :]), axis=2)
+    return [int(n) for n in np.sum(dist <= radius + 1e-12, axis=1)]
+
+
+def _assess(models: _Models, prior: PriorFn, gains: FloatArray, centres: FloatArray,
+            z_own: FloatArray, session_index: int, box: GainBox, safety: SafetySettings
+            ) -> tuple[Assessment, ...]:
+    """The fitted GPs' judgement of the gain sets ``gains`` (n, 4), next session."""
+    if gains.shape[0] == 0:
+        return ()
+    z = scale(gains, box)
+    post = _posterior(models, z, session_index, prior(gains), safety)
+    inside = in_trust_region(z, centres, safety.trust_radius)
+    near = _runs_near(z, z_own, safety.trust_radius)
+    out = []
+    for i in range(z.shape[0]):
+        mu, sd = float(post.rmse_mean[i]), float(post.rmse_sd[i])
+        ok = bool(inside[i] and post.p_nc[i] <= safety.p_unsafe_max
+                  and post.p_sat[i] <= safety.p_unsafe_max)
+        out.append(Assessment(
+            RiseGains(*(float(v) for v in gains[i])), math.exp(mu),
+            _interval_deg(mu, sd),
+            float(post.model_rmse_deg[i]), float(post.p_nc[i]), float(post.p_sat[i]),
+            bool(inside[i]), ok, near[i]))
+    return tuple(out)
 
 
 REFINE_TOP = 8

@@ -298,3 +298,116 @@ def test_admin_pages_are_for_admins(world: World) -> None:
         assert world.client("clinician").get(path).status_code == 403, path
     audit = world.client("admin").get("/admin/audit")
     assert 'id="verify-chain"' in audit.text
+
+
+def _session_proposal(*, centred_on_own: bool, runs_near: int = 3):
+    import numpy as np
+
+    from nmes.bayes import Assessment, Proposal
+    from nmes.bayes.platform import SessionProposal, default_choice
+    from nmes.control import RiseGains
+
+    prop = Proposal(RiseGains(2.5, 3.5, 28.0, 4.2), "acquisition", 3.4, (2.1, 5.6), 4.0, 0.01,
+                    0.02, 0.05, 6, 0, 500, 420, 0.3,
+                    {"trust_radius": 0.2, "p_unsafe_max": 0.05}, runs_near=runs_near,
+                    centred_on_own=centred_on_own)
+    best = Assessment(RiseGains(2.0, 3.0, 25.0, 4.0), 4.7, (1.9, 11.8), 2.2, 0.2, 0.0, False,
+                      False, 0)
+    default, why = default_choice(prop)
+    t = np.arange(0, 30.0, 0.005)
+    return SessionProposal("sine", "proposed", 2, prop, best, default, why, 6, 1, 0, 0, 0.4,
+                           t, 25.0 - 15.0 * np.cos(2 * np.pi * t / 10.0), np.full(t.size, 200.0))
+
+
+def _bayes_tuning(db: Session, s: TherapySession, *, centred_on_own: bool):
+    t = [round(0.05 * k, 2) for k in range(600)]
+    gains = {"alpha1": 2.0, "alpha2": 3.0, "ks": 25.0, "beta": 4.0}
+    cands = [{"gains": gains, "cost": 2.1, "rmse_deg": 2.2, "tracks": True},
+             {"gains": {**gains, "ks": 40.0}, "cost": 3.0, "rmse_deg": 3.0, "tracks": True}]
+    cands, settings = modeling.with_proposal(
+        cands, {"t_s": t, "ref_deg": [25.0] * len(t), "trajectory_dt_s": 0.05},
+        _session_proposal(centred_on_own=centred_on_own))
+    return modeling.create_tuning_result(db, session=s, reference="sine", candidates=cands,
+                                         settings=settings)
+
+
+def _checked(html: str, tuning_id: int) -> list[str]:
+    return re.findall(rf'name="pick-{tuning_id}" value="(\d+)" id="[^"]+" checked', html)
+
+
+def test_tuning_page_shows_the_proposal_and_the_models_best_and_preselects_the_safe_one(
+        world: World, db: Session) -> None:
+    s = _tuning_session(world, db)
+    tr = _bayes_tuning(db, s, centred_on_own=True)
+    db.commit()
+    page = world.client("clinician").get(f"/sessions/{s.id}/tuning")
+    assert page.status_code == 200
+    box = page.text.split('id="bayes-table-sine"')[1].split("</table>")[0]
+    rows = box.split("<tbody>")[1].split("</tr>")[:-1]
+    assert "Proposal" in rows[0] and "Model&#39;s best" in rows[1]
+    cells = [[re.sub(r"<[^>]+>", "", c).strip() for c in re.findall(r"<td[^>]*>(.*?)</td>", r,
+                                                                     re.S)] for r in rows]
+    # expected RMSE, its 90 % interval, the model's prediction, P(NC), P(bound), runs nearby
+    assert cells[0][6:12] == ["3.40", "2.10–5.60", "4.00", "1.0 %", "2.0 %", "3"]
+    assert cells[1][6:12] == ["4.70", "1.90–11.80", "2.20", "20.0 %", "0.0 %", "0"]
+    assert cells[0][12] == "yes" and cells[1][12] == "no"
+    assert "from 6 of this patient" in box and "1 more stopped" in box
+    # the proposal (the last candidate) is preselected, and only once on the page
+    assert _checked(page.text, tr.id) == [str(len(tr.candidates) - 1)]
+    # it is not one of the IGA's ranked candidates
+    assert len(_cells(page.text, "sine")) == 2
+
+
+def test_a_cold_start_proposal_is_offered_but_the_models_best_stays_preselected(
+        world: World, db: Session) -> None:
+    s = _tuning_session(world, db)
+    tr = _bayes_tuning(db, s, centred_on_own=False)
+    db.commit()
+    page = world.client("clinician").get(f"/sessions/{s.id}/tuning")
+    assert _checked(page.text, tr.id) == ["0"]
+    assert "cold start" in page.text.split('id="bayes-sine"')[1].split("</table>")[0]
+    # the clinician's own pick wins over the default
+    modeling.choose_gains(db, tuning=tr, user_id=world.ids["clinician"],
+                          candidate_index=len(tr.candidates) - 1)
+    db.commit()
+    page = world.client("clinician").get(f"/sessions/{s.id}/tuning")
+    assert _checked(page.text, tr.id) == [str(len(tr.candidates) - 1)]
+
+
+def test_history_page_plots_the_gains_tried_and_the_learning_curve(world: World,
+                                                                   db: Session) -> None:
+    import json
+
+    s = _tuning_session(world, db)
+    tr = _bayes_tuning(db, s, centred_on_own=True)
+    modeling.choose_gains(db, tuning=tr, user_id=world.ids["clinician"],
+                          candidate_index=len(tr.candidates) - 1)  # the proposal was run
+    common = {"patient_id": s.patient_id, "session_id": s.id, "kind": "controlled",
+              "reference": "sine", "pw_upper_us": 250, "duration_s": 60, "ts_s": 0.005,
+              "n_samples": 10}
+    prop = Run(**common, role="tuned", gains_source="tuned", tuning_result_id=tr.id,
+               alpha1=2.5, alpha2=3.5, ks=28, beta=4.2, status="completed",
+               metrics={"rmse_deg": 3.1, "tec_s": 60.0})
+    emp = Run(**common, role="empirical", gains_source="empirical", alpha1=1, alpha2=2, ks=30,
+              beta=5, status="completed", metrics={"rmse_deg": 6.5, "tec_s": 60.0})
+    lost = Run(**common, role="empirical", gains_source="empirical", alpha1=9, alpha2=9, ks=9,
+               beta=9, status="stopped", stop_cause="tracking_lost", stop_t_s=7.0,
+               metrics={"rmse_deg": None, "tec_s": None})
+    db.add_all([prop, emp, lost])
+    db.commit()
+    page = world.client("clinician").get(f"/patients/{world.ids['patient']}/history")
+    assert page.status_code == 200
+    assert 'id="tried-sine"' in page.text and 'id="learning-step"' in page.text
+    raw = page.text.split('id="history-data">')[1].split("</script>")[0]
+    learning = json.loads(raw)["learning"]["sine"]
+    tried = {t["run_id"]: t for t in learning["tried"]}
+    assert tried[prop.id]["origin"] == "proposal" and tried[emp.id]["origin"] == "empirical"
+    assert tried[lost.id]["rmse_deg"] is None and not tried[lost.id]["complete"]
+    assert tried[lost.id]["stop_cause"] == "tracking_lost"
+    assert tried[prop.id]["gains"] == {"alpha1": 2.5, "alpha2": 3.5, "ks": 28, "beta": 4.2}
+    curve = learning["curve"]
+    i = curve["sessions"].index(f"S{s.number}")
+    assert curve["tuned"][i] == 3.1 and curve["empirical"][i] == 6.5
+    assert curve["best_so_far"][i] == 3.1
+    assert curve["expected"][i] == 3.4 and [curve["expected_lo"][i],
+                                            curve["expected_hi"][i]] == [2.1, 5.6]

@@ -2,9 +2,10 @@
 
 Two stacks: ``embedded`` (SQLite file + Celery's filesystem broker, the default with nothing
 configured) and ``pg_redis`` (PostgreSQL from ``NMES_TEST_DATABASE_URL`` + Redis db 7 on
-127.0.0.1, marked ``postgres``). Each test gets a fresh database at ``alembic upgrade head``, a
-queue name of its own (so tests on the shared Redis db never see each other's messages), and
-workers started as subprocesses (``nmes worker --pool solo``) that are stopped at the end.
+127.0.0.1, or ``NMES_TEST_REDIS_URL``, marked ``postgres``). Each test gets a fresh database at
+``alembic upgrade head``, a queue name of its own (so tests on the shared Redis db never see
+each other's messages), and workers started as subprocesses (``nmes worker --pool solo``)
+that are stopped at the end.
 Models are trained with a small identification configuration to keep the tier quick; the
 production path uses ``"default"``.
 """
@@ -34,7 +35,8 @@ from workers import db as worker_db
 from workers.config import WorkerSettings
 from workers.embedded import start_worker, stop_worker
 
-REDIS_TEST_URL = "redis://127.0.0.1:6379/7"
+REDIS_TEST_URL = os.environ.get("NMES_TEST_REDIS_URL", "redis://127.0.0.1:6379/7")
+"""The Redis of the ``pg_redis`` stack (db 7 unless ``NMES_TEST_REDIS_URL`` says otherwise)."""
 FINAL = ("succeeded", "failed", "cancelled")
 FAST_CONFIG = {"name": "test-fast", "hidden_units": 8, "max_epochs": 5, "lbfgs_iter": 10}
 """A small one-step network: trains in seconds; enough to exercise the path."""

@@ -59,8 +59,9 @@ def test_next_session_is_prepared_from_exactly_the_right_recordings(stack: Stack
         for t in tunings:
             assert t.model_version_id == models[0].id and t.session_id is None
             assert t.settings["prepared_after_session_id"] == history.session_ids[-1]
-            assert t.settings["preset"] == "later-session" and len(t.candidates) == 30
-            costs = [c["cost"] for c in t.candidates]
+            iga = [c for c in t.candidates if c.get("source") != modeling.PROPOSAL_SOURCE]
+            assert t.settings["preset"] == "later-session" and len(iga) == 30
+            costs = [c["cost"] for c in iga]
             assert costs == sorted(costs)
         # the next session gets them when it reaches tuning
         patient = db.get(Patient, history.patient_id)

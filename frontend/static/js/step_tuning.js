@@ -32,6 +32,15 @@ function plotCandidates(tr) {
                   line: { width: mine ? 3 : 1, color: mine ? COLORS.sim : undefined, dash: c.tracks ? "solid" : "dot" },
                   opacity: mine ? 1 : 0.45 });
   });
+  // the Bayesian optimiser's proposal (not a ranked candidate), simulated on the first model
+  const prop = (tr.proposal?.rows || []).find((r) => r.key === "proposal");
+  const tp = prop ? trace(prop, tr.settings || {}) : null;
+  if (tp) {
+    const mine = prop.index === picked;
+    traces.push({ x: tp.t, y: tp.angle, name: "proposal", mode: "lines",
+                  line: { width: mine ? 3 : 1.5, color: mine ? COLORS.sim : undefined, dash: "dashdot" },
+                  opacity: mine ? 1 : 0.6 });
+  }
   if (!traces.length) { el.textContent = "No simulated responses stored for these candidates."; return; }
   window.Plotly.react(el, traces, {
     height: 340, margin: { t: 50, b: 45, l: 60, r: 15 }, legend: { orientation: "h", y: 1.02, yanchor: "bottom" },
