@@ -148,7 +148,7 @@ def build_program(plan: RunPlan) -> RunProgram:
         search = _SingleStep(plan.pw_us)
     else:
         search = RhoSearch(plan.condition, theta_min_deg=plan.theta_min_deg,
-                           theta_max_deg=theta_max)
+                           theta_max_deg=theta_max, pw_upper_us=plan.pw_upper_us)
     return RhoTestSequence(search, pw_upper_us=plan.pw_upper_us, rest_s=plan.rest_s,
                            ts_s=plan.ts_s, duration_s=plan.duration_s,
                            theta_max_deg=theta_max)
@@ -171,14 +171,19 @@ class _SingleStep:
 class RhoTestSequence:
     """Rho step tests sample by sample: StepTest, rest (PW 0), next StepTest, ...
 
-    The PW of each step comes from the search (:class:`~nmes.protocols.RhoSearch`, or one
-    fixed step); a step's angle reached is :func:`~nmes.protocols.angle_reached_deg` of its
-    samples. A step above ``pw_upper_us`` is never tested: the search ends there. Rest happens
-    between steps, in the run's own (real) time.
+    The PW of each step comes from the search (:class:`~nmes.protocols.RhoSearch`, bounded by
+    the plan's upper bound, or one fixed step); a step's angle reached is
+    :func:`~nmes.protocols.angle_reached_deg` of its samples. A step above ``pw_upper_us`` is
+    never tested (a guard: the search itself stops at the bound). Rest happens between steps,
+    in the run's own (real) time.
 
     Attributes
     ----------
     done : the search is over (the run is complete).
+
+    Each sample carries (:meth:`extras`) the step number (0 while resting), and while resting
+    the seconds of rest left and the PW of the next step, so that the page can count the rest
+    down and say what comes next, also after a reload.
     """
 
     kind = "rho_test"
@@ -199,6 +204,8 @@ class RhoTestSequence:
         self.capped = False
         self.step_index = 0
         self._sample_step = 0
+        self._sample_rest_left_s = 0.0
+        self._next_pw_us = 0.0
         self._step: StepTest | None = None
         self._phase_t0 = 0.0
         self._t: list[float] = []
@@ -211,6 +218,7 @@ class RhoTestSequence:
     def tick(self, t_s: float, angle_deg: float) -> float:
         """PW for the sample at ``t_s``: the current step's, or 0 while resting or done."""
         self._sample_step = 0
+        self._sample_rest_left_s = 0.0
         if self.done:
             return 0.0
         if self._step is not None:
@@ -225,6 +233,7 @@ class RhoTestSequence:
             return pw
         if self.step_index == 0 or t_s - self._phase_t0 >= self.rest_s - 1e-9:
             return self._start_step(t_s, angle_deg)
+        self._sample_rest_left_s = self.rest_s - (t_s - self._phase_t0)
         return 0.0
 
     def _start_step(self, t_s: float, angle_deg: float) -> float:
@@ -257,10 +266,16 @@ class RhoTestSequence:
         if nxt is None or nxt > self.pw_upper_us:  # no useless rest before the end
             self.capped = nxt is not None
             self.done = True
+        self._next_pw_us = 0.0 if self.done or nxt is None else nxt
 
     def extras(self) -> dict[str, float]:
-        """Extra columns of the current sample: ``step`` = step number, 0 while resting."""
-        return {"step": float(self._sample_step)}
+        """Extra columns of the current sample: ``step`` = step number (0 while resting),
+        ``rest_left_s`` = rest left (s, 0 outside a rest), ``next_pw_us`` = PW of the next
+        step (0 outside a rest)."""
+        resting = self._sample_rest_left_s > 0.0
+        return {"step": float(self._sample_step),
+                "rest_left_s": round(self._sample_rest_left_s, 3),
+                "next_pw_us": self._next_pw_us if resting else 0.0}
 
     def result(self) -> dict[str, Any]:
         """The ``rho_result`` of the finish report (rho values null when not found)."""

@@ -44,6 +44,12 @@ HOLD_RANGE_S = (4.0, 7.0)
 NEAR_LIMIT_FRACTION = 0.9
 """rho_max at or above this fraction of the stimulator limit (360 us) advises a higher current."""
 DEFAULT_REST_S = 60.0
+"""Rest (PW 0) after each rho step test (s): the muscle recovers from the 4 s contraction
+(fatigue time constants of 7-15 s, recovery of 40-90 s in the presets, docs/plant.md), so the
+next step's angle is not lowered by the previous one's fatigue."""
+RHO_SEARCH_MAX_STEPS = 6
+"""Step tests of the automatic rho search (:class:`RhoSearch`): up to theta_max within 3-4
+steps, then refinement of both rho."""
 CLOSED_LOOP_SEGMENT_S = 10.0
 """Length of one closed-loop identification segment (s): one sine period, a step's rise and
 hold. Two of them add 20 s of stimulation to the session (issue 17's budget)."""
@@ -330,18 +336,32 @@ class RhoResult:
 class RhoSearch:
     """Search for rho_min and rho_max with a bounded number of 4 s step tests.
 
-    Strategy (deterministic, no randomness):
+    Strategy (deterministic, no randomness), adaptive so that theta_max is reached within a
+    few steps whatever the leg's threshold and slope:
 
-    1. Coarse ramp: from ``start_us`` up in steps of ``ramp_step_us`` until a step reaches
-       theta_max or the stimulator limit. Starting low and going up is the safe, usual
-       clinical order. If the first step already exceeds theta_min, the ramp first steps down
-       until a step stays below it (or PW 0 is reached).
-    2. Refinement: for each target still not met within ``tolerance_deg``, test the PW that
-       interpolates linearly between the closest bracketing points (regula falsi), until the
-       bracket is narrower than ``tolerance_us`` or the step budget runs out.
+    1. Up to theta_max: from ``start_us`` up. While no step moved the knee (angle reached
+       below ``response_deg``, the muscle's threshold is not crossed yet) the PW rises by
+       ``coarse_step_us``. Once the knee moves, the next PW aims at theta_max +
+       ``overshoot_deg`` along the measured angle-vs-PW slope (secant of the two highest
+       steps); while only one step moved the knee, that secant runs through a step below the
+       threshold and underestimates the slope, so it aims only half way. Every rise is kept
+       within [``min_step_us``, ``max_step_us``] and never goes above ``pw_upper_us`` (the
+       session's upper bound, at most the stimulator limit): a rise that would pass it tests
+       the bound itself, and the search ends there if even the bound stays below theta_max.
+       If the first step already exceeds
+       theta_min, the search first steps down by ``coarse_step_us`` until a step stays below
+       it (or PW 0 is reached).
+    2. Refinement: for each target still not met within ``tolerance_deg``, widest bracket
+       first, test the PW that interpolates linearly between the closest bracketing points
+       (regula falsi), until the bracket is narrower than ``tolerance_us`` or the budget of
+       ``max_steps`` steps runs out.
     3. Result: rho is interpolated between the bracketing points (the tested point itself when
        it reached the target within tolerance). A theta_max never reached gives rho_max =
        400 us and ``near_limit``.
+
+    The clinic's automatic search (the bridge) and the in-silico study's rho tests
+    (:func:`run_rho_tests`) are this one procedure with the same defaults; the clinic plans
+    :func:`rho_search_plan_s` seconds for it.
 
     Use: ``while (pw := search.next_pw_us()) is not None: search.record(pw, reached)``, then
     ``search.result``.
@@ -349,8 +369,13 @@ class RhoSearch:
 
     condition: str
     start_us: float | None = None
-    ramp_step_us: float = 30.0
-    max_steps: int = 14
+    coarse_step_us: float = 60.0
+    max_step_us: float = 60.0
+    min_step_us: float = 10.0
+    response_deg: float = 2.0
+    overshoot_deg: float = 3.0
+    max_steps: int = RHO_SEARCH_MAX_STEPS
+    pw_upper_us: float = STIMULATOR_PW_LIMIT_US
     tolerance_deg: float = 1.0
     tolerance_us: float = 4.0
     theta_min_deg: float = THETA_MIN_DEG
@@ -367,7 +392,14 @@ class RhoSearch:
             raise ValueError("need 0 < theta_min_deg < theta_max_deg")
         if self.max_steps < 2:
             raise ValueError("max_steps must be at least 2")
-        _check_pw("start_us", self.start_us)
+        if not 0 < self.min_step_us <= self.max_step_us:
+            raise ValueError("need 0 < min_step_us <= max_step_us")
+        if not self.coarse_step_us > 0:
+            raise ValueError("coarse_step_us must be positive")
+        _check_pw("pw_upper_us", self.pw_upper_us)
+        if self.pw_upper_us <= 0:
+            raise ValueError("pw_upper_us must be positive")
+        self.start_us = min(_check_pw("start_us", self.start_us), self.pw_upper_us)
 
     # -- the two targets as (lower bracket, upper bracket) of tested points
     def _bracket(self, target: float) -> tuple[tuple[float, float] | None,
@@ -393,6 +425,22 @@ class RhoSearch:
         """True once both rho are found, theta_max is out of reach, or the budget is spent."""
         return self.next_pw_us() is None
 
+    def _rise_us(self) -> float:
+        """How far above the highest step the next one goes (us), from the measured slope."""
+        _, theta_max = self._targets()
+        p1, a1 = max(self.points)
+        if a1 < self.response_deg:  # the knee does not move yet: threshold not crossed
+            return self.coarse_step_us
+        below = [p for p in self.points if p[0] < p1]
+        p0, a0 = max(below) if below else (0.0, 0.0)  # PW 0 leaves the knee at rest
+        a0 = max(a0, 0.0)
+        if a1 <= a0:  # no slope measured (noise, fatigue): go up carefully
+            return self.min_step_us
+        rise = (theta_max + self.overshoot_deg - a1) * (p1 - p0) / (a1 - a0)
+        if a0 < self.response_deg:  # the secant runs through a step below the threshold
+            rise *= 0.5
+        return min(self.max_step_us, max(self.min_step_us, rise))
+
     def next_pw_us(self) -> float | None:
         """PW of the next step test (us), or None when the search is over."""
         if len(self.points) >= self.max_steps:
@@ -404,19 +452,23 @@ class RhoSearch:
         pws = [p for p, _ in self.points]
         if min(a for _, a in self.points) >= theta_min:  # even the weakest step went too far
             lowest = min(pws)
-            return None if lowest <= 0 else float(max(0.0, lowest - self.ramp_step_us))
-        if max(a for _, a in self.points) < theta_max:  # keep ramping up
+            return None if lowest <= 0 else float(max(0.0, lowest - self.coarse_step_us))
+        if max(a for _, a in self.points) < theta_max - self.tolerance_deg:  # keep going up
             highest = max(pws)
-            if highest >= STIMULATOR_PW_LIMIT_US:
+            if highest >= self.pw_upper_us:  # theta_max is out of reach below the bound
                 return None
-            return float(min(STIMULATOR_PW_LIMIT_US, highest + self.ramp_step_us))
+            return float(min(self.pw_upper_us, round(highest + self._rise_us())))
+        open_targets = []
         for target in (theta_min, theta_max):
             if not self._met(target):
                 lo, hi = self._bracket(target)
-                assert lo is not None and hi is not None
-                pw = float(round(_interpolate(lo, hi, target)))
-                return min(max(pw, lo[0] + 1.0), hi[0] - 1.0)  # strictly inside the bracket
-        return None
+                if lo is not None and hi is not None:
+                    open_targets.append((hi[0] - lo[0], lo, hi, target))
+        if not open_targets:
+            return None
+        _, lo, hi, target = max(open_targets)  # the widest bracket first
+        pw = float(round(_interpolate(lo, hi, target)))
+        return min(max(pw, lo[0] + 1.0), hi[0] - 1.0)  # strictly inside the bracket
 
     def record(self, pw_us: float, angle_deg_reached: float) -> None:
         """Store the angle reached by the step test at ``pw_us``."""
@@ -460,6 +512,23 @@ def _interpolate(lo: tuple[float, float], hi: tuple[float, float], target: float
     if a1 <= a0:
         return 0.5 * (p0 + p1)
     return p0 + (target - a0) * (p1 - p0) / (a1 - a0)
+
+
+def rho_search_plan_s(*, max_steps: int = RHO_SEARCH_MAX_STEPS,
+                      rest_s: float = DEFAULT_REST_S, step_s: float = STEP_TEST_S) -> float:
+    """Planned length of an automatic rho search (s): every step and the rests between them.
+
+    Parameters
+    ----------
+    max_steps : step tests of the search (its budget).
+    rest_s : rest after each step but the last (s).
+    step_s : length of one step test (s).
+
+    Returns
+    -------
+    ``max_steps * step_s + (max_steps - 1) * rest_s`` plus one second for late control ticks.
+    """
+    return max_steps * step_s + (max_steps - 1) * rest_s + 1.0
 
 
 def run_rho_tests(knee: Plant, condition: str, *, rest_s: float = DEFAULT_REST_S,

@@ -42,6 +42,7 @@ from backend.states import RUN_ACTIVE, RUN_FINISHED, page_vocabulary
 from nmes import paper
 from nmes.control import STIMULATOR_PW_LIMIT_US
 from nmes.paper import IDENTIFICATION_RUN_S, THETA_MIN_DEG
+from nmes.protocols import DEFAULT_REST_S, RHO_SEARCH_MAX_STEPS
 from nmes.references import RUN_DURATION_S, STEP_DEG, TRANSIENT_S
 
 STEP_PAGES = {  # session state -> the slug of its wizard page
@@ -52,9 +53,9 @@ STEP_PAGES = {  # session state -> the slug of its wizard page
 STEP_TITLES = {"setup": "Setup", "motor_point": "Motor point", "rho_tests": "rho tests",
                "identification": "Identification run", "tuning": "Tuning",
                "controlled": "Controlled runs", "closed": "Closed"}
-RHO_REST_S = 60.0
-"""The bridge's rest between two steps of the automatic rho search (bridge.plan.DEFAULT_REST_S,
-docs/bridge.md); the page counts it down."""
+RHO_REST_S = DEFAULT_REST_S
+"""The bridge's rest between two steps of the automatic rho search (docs/bridge.md); the page
+counts it down from the bridge's own ``rest_left_s`` column."""
 JOB_LABELS = {
     ("train_model", None): "Training the patient's model",
     ("tune_gains", None): "Tuning the gains",
@@ -237,7 +238,8 @@ def wizard_page(db: Session, *, session: TherapySession) -> dict[str, Any]:
         "controlled_s": RUN_DURATION_S[patient.condition],
         "empirical_gains": paper.gains_dict(paper.empirical_gains(session.number)),
         "tuning": _tuning_view(db, session), "jobs": _session_jobs(db, session),
-        "rho_rest_s": RHO_REST_S, "transient_s": TRANSIENT_S,
+        "rho_rest_s": RHO_REST_S, "rho_search_steps": RHO_SEARCH_MAX_STEPS,
+        "rho_search_s": runs_service.RHO_AUTO_MAX_S, "transient_s": TRANSIENT_S,
         "in_band_fraction": IN_BAND_FRACTION,
         "rest_s": paper.REST_BETWEEN_RUNS_S, "states": page_vocabulary(),
         "complete_fraction": COMPLETE_FRACTION,

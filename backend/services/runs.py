@@ -25,13 +25,15 @@ from backend.states import RUN_ACTIVE, RUN_FINISHED, RUN_ON_DEVICE, RUN_TERMINAL
 from nmes.control import DEFAULT_TAU_S, STIMULATOR_PW_LIMIT_US, RiseGains
 from nmes.metrics import pearson_corr, run_metrics
 from nmes.paper import CONTROL_TS_S, IDENTIFICATION_RUN_S, OPEN_LOOP_TS_S, THETA_MIN_DEG
+from nmes.protocols import rho_search_plan_s
 from nmes.references import RUN_DURATION_S, STEP_DEG
 
 KIND_STATE = {"rho_test": "rho_tests", "identification": "identification",
               "controlled": "controlled"}
 IDENTIFICATION_DURATION_S = IDENTIFICATION_RUN_S
 RHO_STEP_S = 4.0
-RHO_AUTO_MAX_S = 180.0
+RHO_AUTO_MAX_S = rho_search_plan_s()
+"""Planned length of the automatic rho search: its steps and the rests between them."""
 TERMINAL = RUN_TERMINAL
 TIME_MARGIN_S = 1.0
 

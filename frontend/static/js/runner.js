@@ -18,7 +18,8 @@ let current = null; // {run, stopping, done}
 let planning = false;
 const page = pageData();
 const CAUSES = page.stop_causes || {};
-const RHO_REST_S = page.rho_rest_s || 60; // the bridge's rest between two rho steps
+const RHO_REST_S = page.rho_rest_s; // the bridge's rest between two rho steps (s)
+const RHO_STEPS = page.rho_search_steps; // the automatic search's budget of steps
 
 const $ = (id) => document.getElementById(id);
 const esc = (s) => String(s).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
@@ -122,6 +123,21 @@ function endWords(ev, run) {
   return `Run ${run.id} ${ev.stop_cause ? "stopped" : ev.status}${cause}`;
 }
 
+/** The automatic rho search's rest, explained: why it rests, the countdown, what comes next
+ * (``null`` hides it). */
+function showRest(rest) {
+  const box = $("rho-rest");
+  if (!box) return;
+  if (!rest) { box.hidden = true; return; }
+  const next = rest.nextPw > 0
+    ? `Next: step ${rest.step + 1} at ${Math.round(rest.nextPw)} µs, chosen from the angle reached by the steps so far (it aims at the next target angle along their slope).`
+    : "";
+  box.innerHTML = `<strong>Rest: next step in <span id="rho-rest-left">${Math.ceil(rest.left)}</span> s.</strong> ` +
+    `After each 4 s step the stimulation is off for ${RHO_REST_S} s so that the muscle recovers: a tired muscle extends the knee less, and the next step would find too high a rho. ` +
+    `${next} Keep the leg relaxed and ask the patient about comfort; STOP ends the search at any time.`;
+  box.hidden = false;
+}
+
 export function watchRun(run, { title } = {}) {
   if (current && current.run.id === run.id) return current.done; // watched already
   const panel = $("run-panel");
@@ -150,26 +166,32 @@ async function follow(state, title) {
                                               durationS: run.duration_s, tsS: run.ts_s,
                                               pwUpperUs: run.pw_upper_us });
   let over = false; // the bridge reported the end: stimulation is off
-  let restFrom = null; // the automatic rho search rests (PW 0, column step = 0) between steps
+  let lastStep = 0; // the automatic rho search's step number (column step; 0 while resting)
   const onChunk = (cols) => {
     plot.append(cols);
-    const t = cols.t_s[cols.t_s.length - 1];
+    const i = cols.t_s.length - 1;
+    const t = cols.t_s[i];
     progress.value = Math.min(100, (100 * t) / run.duration_s);
     if (over) return; // the run is over: its end stays shown
     let what = `${t.toFixed(1)} s of ${run.duration_s} s`;
     if (run.mode === "auto" && cols.step) {
-      const step = cols.step[cols.step.length - 1];
-      if (step === 0 && t > 1) {
-        if (restFrom === null) restFrom = cols.t_s[cols.step.indexOf(0)] ?? t;
-        const left = Math.max(0, RHO_REST_S - (t - restFrom));
-        what = `resting between two steps so that the muscle recovers: about ${Math.ceil(left)} s left (${t.toFixed(0)} s of at most ${run.duration_s} s)`;
-      } else if (step > 0) { restFrom = null; what = `step ${step}, ${t.toFixed(1)} s of at most ${run.duration_s} s`; }
+      const step = cols.step[i];
+      const left = cols.rest_left_s ? cols.rest_left_s[i] : 0; // the bridge's own count
+      if (step > 0) {
+        lastStep = step;
+        what = `step ${step} of at most ${RHO_STEPS}: ${Math.round(cols.pw_us[i])} µs for 4 s, ${t.toFixed(1)} s of at most ${run.duration_s} s`;
+        showRest(null);
+      } else if (left > 0) {
+        what = `resting after step ${lastStep || "?"}: next step in ${Math.ceil(left)} s`;
+        showRest({ left, step: lastStep, nextPw: cols.next_pw_us ? cols.next_pw_us[i] : 0 });
+      }
     }
     status.textContent = `${state.stopping ? "Stopping… " : "Running: "}${what}`;
   };
   let resolveEnd;
   const ended = new Promise((r) => { resolveEnd = r; });
   const showEnd = (ev) => {
+    showRest(null);
     if (!over) {
       over = true;
       stopBtn.hidden = true; // the bridge reported the end (PW 0, stimulator stopped)
