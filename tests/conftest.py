@@ -4,17 +4,61 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 from tests.support import PG_ENV, REPO_ROOT
+from tests.support.processes import Processes
 
 SHARED_DIR = REPO_ROOT.parent / "shared"
 # NMES_RECORDINGS_DIR: for a checkout that is not next to shared/ (a git worktree elsewhere)
 RECORDINGS_DIR = Path(os.environ.get("NMES_RECORDINGS_DIR")
                       or SHARED_DIR / "data" / "eaai2021-recordings")
+
+
+CHECKOUT_DATA_DIR = REPO_ROOT / "var"
+"""The app's default data dir (``NMES_DATA_DIR``) in the checkout: tests never write there."""
+_BEFORE = pytest.StashKey[set[str]]()
+
+
+def checkout_files() -> set[str]:
+    """Files under the checkout's ``var/`` and untracked files git does not ignore (paths
+    relative to the checkout)."""
+    found = {str(p.relative_to(REPO_ROOT)) for p in CHECKOUT_DATA_DIR.rglob("*") if p.is_file()}
+    try:
+        listed = subprocess.run(["git", "ls-files", "--others", "--exclude-standard", "-z"],
+                                cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired):  # no git: var/ alone
+        return found
+    if listed.returncode == 0:  # else not a git checkout (an sdist): var/ alone
+        found.update(f for f in listed.stdout.split("\0") if f)
+    return found
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Note what the checkout holds before the tests (in the controller process only)."""
+    if not hasattr(session.config, "workerinput"):
+        session.config.stash[_BEFORE] = checkout_files()
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """Fail the run if the tests created files in the checkout (under ``var/``, or untracked)."""
+    before = session.config.stash.get(_BEFORE, None)
+    if before is None:
+        return
+    created = sorted(checkout_files() - before)
+    if not created:
+        return
+    shown = "\n  ".join(created[:20]) + ("\n  ..." if len(created) > 20 else "")
+    session.config.get_terminal_writer().line(
+        f"\nthe test run created {len(created)} file(s) in the checkout (tests must write "
+        f"under tmp_path; or another process wrote there meanwhile):\n  {shown}", red=True)
+    if session.exitstatus == pytest.ExitCode.OK:
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -39,3 +83,10 @@ def recordings_dir() -> Path:
 def recordings_index(recordings_dir: Path) -> list[dict[str, Any]]:
     """Entries of the recordings' index.json: file, subject, gains, RMSE recomputed."""
     return json.loads((recordings_dir / "index.json").read_text())  # type: ignore[no-any-return]
+
+
+@pytest.fixture
+def processes(tmp_path: Path) -> Iterator[Processes]:
+    """Subprocesses of the test (logs under its tmp dir), stopped at its end."""
+    with Processes(tmp_path) as procs:
+        yield procs

@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 
 from backend.audit import GENESIS_HASH, _content, entry_hash
 from backend.models import AuditEntry, AuditHead
-from tests.api.conftest import World
+from tests.api.world import World
 
 CONTENT = ("id", "at", "actor_kind", "actor_id", "actor_name", "action", "resource",
            "resource_id", "patient_id", "ip", "detail")

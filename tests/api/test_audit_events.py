@@ -9,7 +9,7 @@ from sqlalchemy.orm import Session
 
 from backend.auth import CSRF_HEADER
 from backend.models import AuditEntry, utcnow
-from tests.api.conftest import PASSWORD, World
+from tests.api.world import PASSWORD, World
 
 
 def entries(db: Session) -> list[AuditEntry]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi.testclient import TestClient
 
 from backend.auth import CSRF_COOKIE, CSRF_HEADER, SESSION_COOKIE
-from tests.api.conftest import PASSWORD, World
+from tests.api.world import PASSWORD, World
 
 
 def login(world: World, username: str, password: str = PASSWORD) -> TestClient:

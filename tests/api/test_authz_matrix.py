@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 
 from backend.models import Run
 from backend.services import accounts, modeling, sessions
-from tests.api.conftest import PASSWORD, World, chunk_body
+from tests.api.world import PASSWORD, World, chunk_body
 
 CALLERS = ("anon", "clinician", "other_clinician", "admin", "clinic_admin", "device",
            "other_device")

@@ -14,7 +14,7 @@ from backend.models import Run, RunChunk
 from backend.services import demo_seed, runs
 from backend.services import recording_store as store
 from nmes.recordings import Recording
-from tests.api.conftest import World
+from tests.api.world import World
 
 
 def test_a_seeded_run_is_stored_chunk_by_chunk_through_the_device_path(

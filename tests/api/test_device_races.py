@@ -17,7 +17,7 @@ import pytest
 
 from backend.models import Run
 from backend.services import recording_store as store
-from tests.api.conftest import chunk_body
+from tests.api.world import chunk_body
 from tests.bridge.live_backend import LiveBackend
 from tests.support import PG_ENV, pg_database
 
@@ -103,6 +103,8 @@ def finish_body(n_chunks: int, n_samples: int) -> dict[str, Any]:
     return {"status": "completed", "n_chunks": n_chunks, "n_samples": n_samples}
 
 
+# a uvicorn server per stack; test_device_runs.py covers the device API in process
+@pytest.mark.slow
 def test_finish_racing_the_last_chunk_always_finalises(backend: LiveBackend,
                                                        device: httpx.Client) -> None:
     stuck = []
@@ -123,6 +125,8 @@ def test_finish_racing_the_last_chunk_always_finalises(backend: LiveBackend,
     assert not stuck, f"runs left unfinished after finish raced the last chunk: {stuck}"
 
 
+# a uvicorn server per stack; test_device_runs.py covers the device API in process
+@pytest.mark.slow
 def test_overlapping_neighbours_sent_together_store_one(backend: LiveBackend,
                                                         device: httpx.Client) -> None:
     both = []
@@ -140,6 +144,8 @@ def test_overlapping_neighbours_sent_together_store_one(backend: LiveBackend,
     assert not both, f"overlapping chunks both answered (expected one 201, one 422): {both}"
 
 
+# a uvicorn server per stack; test_device_runs.py covers the device API in process
+@pytest.mark.slow
 def test_finish_and_a_stray_chunk_together_leave_a_consistent_run(
         backend: LiveBackend, device: httpx.Client) -> None:
     """A chunk beyond the n_chunks reported at the same moment: either the chunk is refused
@@ -159,6 +165,8 @@ def test_finish_and_a_stray_chunk_together_leave_a_consistent_run(
         end_run(backend, rid)
 
 
+# a uvicorn server per stack; test_device_runs.py covers the device API in process
+@pytest.mark.slow
 def test_concurrent_identical_retries_store_one_chunk(backend: LiveBackend,
                                                       device: httpx.Client) -> None:
     rid = start_run(backend, device)

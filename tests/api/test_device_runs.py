@@ -13,17 +13,7 @@ from sqlalchemy.orm import Session
 
 from backend.models import Run, RunChunk
 from backend.routers import device as device_router
-from tests.api.conftest import World, chunk_body
-
-
-def claim_and_start(world: World) -> dict[str, Any]:
-    dev = world.client("device")
-    r = dev.get("/api/v1/device/runs/next")
-    assert r.status_code == 200, r.text
-    plan = r.json()
-    assert plan["run_id"] == world.ids["run"]
-    assert dev.post(f"/api/v1/device/runs/{plan['run_id']}/started", json={}).status_code == 200
-    return plan
+from tests.api.world import World, chunk_body, claim_and_start
 
 
 def stored_chunks(db: Session, run_id: int) -> int:

@@ -12,7 +12,7 @@ import pytest
 
 from nmes.metrics import run_metrics
 from nmes.recordings import parse_csv, read_csv
-from tests.api.conftest import World
+from tests.api.world import World
 
 
 def import_file(world: World, path: Path, role: str = "tuned") -> Any:

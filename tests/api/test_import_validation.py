@@ -9,7 +9,7 @@ from sqlalchemy.orm import Session
 
 from backend.models import AuditEntry, Run, TherapySession
 from backend.services.history import history_tables
-from tests.api.conftest import World
+from tests.api.world import World
 
 HEADER = "t_s,ref_deg,angle_deg,pw_us"
 

@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 
 from backend.app import create_app
 from backend.settings import Settings
-from tests.api.conftest import World, chunk_body, user_client
+from tests.api.world import World, chunk_body, user_client
 
 REDIS_URL = os.environ.get("NMES_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
 

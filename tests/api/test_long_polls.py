@@ -19,9 +19,8 @@ from backend.models import User
 from backend.routers import device as device_router
 from backend.routers.device import MAX_POLLS_PER_DEVICE, SAFETY_CHECK_S
 from backend.settings import Settings
-from tests.api.conftest import World, user_client
-from tests.api.test_device_runs import claim_and_start
 from tests.api.test_live import REDIS_URL, _redis_available
+from tests.api.world import World, claim_and_start, user_client
 
 
 @contextmanager

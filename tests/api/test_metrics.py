@@ -8,8 +8,7 @@ from fastapi.testclient import TestClient
 
 from backend.app import create_app
 from backend.settings import Settings
-from tests.api.conftest import World, chunk_body
-from tests.api.test_device_runs import claim_and_start
+from tests.api.world import World, chunk_body, claim_and_start
 
 
 def value(text: str, name: str) -> float:

@@ -18,7 +18,7 @@ from backend.models import Run, TherapySession
 from backend.services import recording_store as store
 from backend.services import runs
 from backend.states import RUN_ACTIVE
-from tests.api.conftest import World, chunk_body
+from tests.api.world import World, chunk_body
 
 RHO = {"kind": "rho_test", "mode": "single", "pw_us": 120, "pw_upper_us": 300}
 

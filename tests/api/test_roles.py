@@ -6,7 +6,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from backend.models import AuditEntry
-from tests.api.conftest import World
+from tests.api.world import World
 
 
 def test_a_clinic_admin_sees_and_manages_their_own_clinic_only(world: World,

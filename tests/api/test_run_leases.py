@@ -15,8 +15,7 @@ from sqlalchemy.orm import Session
 from backend.models import AuditEntry, Run
 from backend.services import run_leases
 from backend.sweeper import sweep_once
-from tests.api.conftest import World, chunk_body
-from tests.api.test_device_runs import claim_and_start
+from tests.api.world import World, chunk_body, claim_and_start
 from tests.bridge.live_backend import LiveBackend
 
 SILENT_S = 0.2
@@ -174,6 +173,7 @@ def _start(live: LiveBackend, client: httpx.Client) -> int:
     return rid
 
 
+@pytest.mark.slow  # a uvicorn server; sweep_once is tested in process above
 def test_the_servers_sweeper_ends_lost_and_unanswered_runs(swept_backend: LiveBackend) -> None:
     live = swept_backend
     with httpx.Client(base_url=live.url + "/api/v1/device", timeout=30,

@@ -27,7 +27,7 @@ from backend.auth import (  # noqa: E402
     token_digest,
 )
 from backend.models import Device, User, WebSession, utcnow  # noqa: E402
-from tests.api.conftest import World  # noqa: E402
+from tests.api.world import World  # noqa: E402
 
 pytestmark = pytest.mark.slow
 

@@ -13,7 +13,7 @@ from pydantic import ValidationError
 from backend.app import create_app
 from backend.security import real_client_address, safe_redirect_path
 from backend.settings import DEFAULT_SECRET_KEY, Settings
-from tests.api.conftest import World
+from tests.api.world import World
 
 OFF_SITE = [
     "/\\example.invalid/x", "/\t/example.invalid/x", "/\n/example.invalid/x",

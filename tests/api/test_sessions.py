@@ -7,7 +7,7 @@ from typing import Any
 
 from fastapi.testclient import TestClient
 
-from tests.api.conftest import World, chunk_body
+from tests.api.world import World, chunk_body
 
 GAINS = {"alpha1": 1.0, "alpha2": 2.0, "ks": 30.0, "beta": 5.0}
 

@@ -6,7 +6,7 @@ import pytest
 from pydantic import ValidationError
 
 from backend.settings import Settings
-from tests.api.conftest import World
+from tests.api.world import World
 
 
 def test_production_refuses_the_default_secret(monkeypatch: pytest.MonkeyPatch) -> None:

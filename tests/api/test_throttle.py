@@ -19,7 +19,7 @@ from sqlalchemy.orm import Session
 from backend.models import AuditEntry, LoginThrottle, utcnow
 from backend.services import accounts
 from backend.settings import Settings
-from tests.api.conftest import PASSWORD, World
+from tests.api.world import PASSWORD, World
 from tests.support import free_port
 
 LOGIN = "/api/v1/auth/login"

@@ -4,20 +4,19 @@
 Set-up goes through the backend's own services (clinic, clinician, device token, a patient
 with a session on that device at the controlled-runs step, planned and confirmed runs); the
 bridge talks to it over HTTP only. :meth:`LiveBackend.kill` is a SIGKILL (a crash), and
-:meth:`LiveBackend.start` brings it back on the same port and database.
+:meth:`LiveBackend.start` brings it back on the same port and database. Its processes (the
+backend, and the bridges a test starts with :attr:`LiveBackend.processes`) are supervised by
+:class:`tests.support.processes.Processes`.
 """
 
 from __future__ import annotations
 
 import os
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
 from alembic import command
 
@@ -27,6 +26,7 @@ from backend.services import recording_store as store
 from backend.settings import Settings
 from nmes import paper
 from tests.support import REPO_ROOT, alembic_config, free_port
+from tests.support.processes import Processes
 
 EMPIRICAL_GAINS = paper.gains_dict(paper.empirical_gains(1))
 
@@ -41,7 +41,7 @@ class LiveBackend:
         self.db_url = db_url or f"sqlite:///{tmp_path / 'backend.sqlite3'}"
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        self.proc: subprocess.Popen[bytes] | None = None
+        self.processes = Processes(tmp_path)
         command.upgrade(alembic_config(self.db_url), "head")
         self.app = create_app(Settings(DATABASE_URL=self.db_url, SECRET_KEY="bridge-tests",
                                        REDIS_URL=None, CELERY_BROKER_URL=None))
@@ -72,28 +72,18 @@ class LiveBackend:
                 **self.extra_env}
 
     def start(self) -> None:
-        """Start uvicorn and wait until it answers."""
-        self.proc = subprocess.Popen(
+        """Start uvicorn (process ``backend``, log ``backend.log``) and wait until it answers."""
+        self.processes.start(
+            "backend",
             [sys.executable, "-m", "uvicorn", "backend.app:create_app", "--factory",
              "--host", "127.0.0.1", "--port", str(self.port), "--log-level", "warning"],
-            cwd=REPO_ROOT, env=self.env())
-        deadline = time.monotonic() + 60.0
-        while time.monotonic() < deadline:
-            assert self.proc.poll() is None, "the backend died at start"
-            try:
-                if httpx.get(self.url + "/healthz", timeout=1.0).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        raise RuntimeError("the backend did not start")
+            self.env())
+        self.processes.wait_http("backend", self.url + "/healthz", timeout_s=60.0)
 
     def kill(self) -> None:
         """SIGKILL the backend (a crash)."""
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGKILL)
-            self.proc.wait()
-        self.proc = None
+        if self.processes.alive("backend"):
+            self.processes.kill("backend")
 
     def plan_controlled(self, duration_s: float, reference: str = "sine") -> int:
         """Plan and confirm a controlled run with empirical gains; its id."""
@@ -134,6 +124,6 @@ class LiveBackend:
             time.sleep(0.1)
 
     def close(self) -> None:
-        """Kill the process and release the engine."""
-        self.kill()
+        """Stop any bridge started with :attr:`processes`, then the backend; release the engine."""
+        self.processes.stop_all()
         self.app.state.engine.dispose()

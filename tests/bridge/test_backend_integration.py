@@ -7,9 +7,9 @@ are marked slow. Each asserts on what the backend stored, never on wall-clock du
 from __future__ import annotations
 
 import json
+import signal
 import sqlite3
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -22,7 +22,8 @@ from bridge.drivers import SimulatedDevice
 from bridge.runner import RunEnd
 from bridge.safety import SafetyConfig
 from bridge.service import Bridge, BridgeConfig
-from tests.bridge.live_backend import REPO_ROOT, LiveBackend
+from tests.bridge.live_backend import LiveBackend
+from tests.support.processes import nmes
 
 pytestmark = pytest.mark.slow
 TS = 0.005
@@ -109,11 +110,11 @@ def test_backend_crash_mid_run_every_sample_stored_once(backend: LiveBackend,
         assert bt.close()
 
 
-def bridge_process(backend: LiveBackend, journal: Path) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(
-        [sys.executable, "-m", "nmes_cli.main", "bridge", "--backend", backend.url,
-         "--token", backend.token, "--simulated", "healthy", "--seed", "3",
-         "--journal", str(journal)], cwd=REPO_ROOT)
+def bridge_process(backend: LiveBackend, name: str, journal: Path) -> subprocess.Popen[bytes]:
+    """``nmes bridge --simulated healthy`` as process ``name`` of the backend's supervisor."""
+    return backend.processes.start(name, nmes(
+        "bridge", "--backend", backend.url, "--token", backend.token, "--simulated", "healthy",
+        "--seed", "3", "--journal", str(journal)))
 
 
 def journaled_samples(journal: Path, run_id: int) -> int:
@@ -126,25 +127,24 @@ def test_bridge_crash_mid_run_journal_delivered_and_run_stopped(backend: LiveBac
                                                                 tmp_path: Path) -> None:
     run_id = backend.plan_controlled(30.0)
     journal = tmp_path / "journal.sqlite3"
-    first = bridge_process(backend, journal)
+    bridge_process(backend, "bridge-1", journal)
     try:
         wait_for_samples(backend, run_id, 600)
     finally:
-        first.kill()  # SIGKILL: no clean-up, no finish report
-        first.wait()
+        backend.processes.kill("bridge-1")  # SIGKILL: no clean-up, no finish report
     n_journaled = journaled_samples(journal, run_id)
     assert n_journaled >= 600
     assert backend.run(run_id)["status"] == "running"
-    second = bridge_process(backend, journal)
+    bridge_process(backend, "bridge-2", journal)
     try:
         assert backend.wait_status(run_id, ("completed", "stopped"), 60) == "stopped"
         row = backend.run(run_id)
         # the backend's cause list has no bridge_restart yet: the bridge then sends bridge_error
         assert row["stop_cause"] in ("bridge_restart", "bridge_error")
         assert_stored_once(backend, run_id, journal, n_journaled)
-    finally:
-        second.send_signal(2)  # Ctrl-C: clean exit
-        assert second.wait(30) == 0
+    finally:  # Ctrl-C: clean exit
+        assert backend.processes.stop("bridge-2", signal.SIGINT, timeout_s=30) == 0, \
+            backend.processes.log("bridge-2")
 
 
 def test_link_lost_stops_stimulation_and_keeps_the_data(backend: LiveBackend,

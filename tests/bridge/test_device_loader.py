@@ -21,7 +21,7 @@ from bridge.plan import RunPlan
 from bridge.safety import PlanRefusedError, SafetyConfig
 from nmes_cli.bridge_cmd import within_device_limits
 from nmes_cli.main import main
-from tests.bridge.conftest import controlled_plan
+from tests.bridge.rig import controlled_plan
 
 CALLS: list[dict[str, Any]] = []
 

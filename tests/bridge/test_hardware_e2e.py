@@ -15,7 +15,6 @@ import json
 import signal
 import sqlite3
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -24,9 +23,10 @@ import pytest
 
 from nmes.plant import VirtualKnee
 from tests.bridge.emulators import EmulatedChair
-from tests.bridge.live_backend import REPO_ROOT, LiveBackend
+from tests.bridge.live_backend import LiveBackend
 from tests.bridge.test_backend_integration import wait_for_samples
 from tests.bridge.test_rehastim import wait_for
+from tests.support.processes import nmes
 
 pytestmark = pytest.mark.slow
 pytest.importorskip("serial")
@@ -41,9 +41,10 @@ def chair() -> Iterator[EmulatedChair]:
 
 def hardware_bridge(backend: LiveBackend, chair: EmulatedChair,
                     journal: Path) -> subprocess.Popen[bytes]:
-    """``nmes bridge --device`` on the emulated ports (module path: any installed metadata)."""
-    return subprocess.Popen(
-        [sys.executable, "-m", "nmes_cli.main", "bridge", "--backend", backend.url,
+    """``nmes bridge --device`` on the emulated ports (module path: any installed metadata),
+    process ``bridge`` of the backend's supervisor (stopped with it)."""
+    return backend.processes.start("bridge", nmes(
+        "bridge", "--backend", backend.url,
          "--token", backend.token, "--journal", str(journal),
          "--device", "bridge.devices.hardware:rehastim2_device",
          "--device-option", f"stimulator_port={chair.stim.port}",
@@ -54,7 +55,7 @@ def hardware_bridge(backend: LiveBackend, chair: EmulatedChair,
          "--device-option", "stale_s=0.5",
          # a slow answer of a loaded backend is not a lost link; the timing rules at their
          # widest (the emulators share this process's GIL)
-         "--link-lost-s", "3", "--max-pw-hold-ms", "250"], cwd=REPO_ROOT)
+         "--link-lost-s", "3", "--max-pw-hold-ms", "250"))
 
 
 def journaled_pw_us(journal: Path, run_id: int) -> list[float]:
@@ -79,7 +80,7 @@ def stops_stimulating(chair: EmulatedChair) -> bool:
 def test_controlled_runs_on_emulated_hardware_and_every_stop(
         backend: LiveBackend, chair: EmulatedChair, tmp_path: Path) -> None:
     journal = tmp_path / "journal.sqlite3"
-    bridge = hardware_bridge(backend, chair, journal)
+    hardware_bridge(backend, chair, journal)
     try:
         # 1. a complete controlled run at 200 Hz
         run_id = backend.plan_controlled(5.0)
@@ -128,8 +129,8 @@ def test_controlled_runs_on_emulated_hardware_and_every_stop(
         assert finished(backend, run_id)["stop_cause"] == "patient_button"
         assert stops_stimulating(chair)
     finally:
-        bridge.send_signal(signal.SIGTERM)
-        assert bridge.wait(60) == 0
+        assert backend.processes.stop("bridge", signal.SIGTERM, timeout_s=60) == 0, \
+            backend.processes.log("bridge")
     assert not chair.stim.stimulating()
     assert chair.stim.violations == []  # every frame of the whole session was valid
     assert chair.stim.watchdog_expired == 0  # the bridge stopped it, not the device
@@ -142,7 +143,7 @@ def test_sigterm_mid_run_stops_the_device_and_the_bridge_exits(
         run_id = backend.plan_controlled(30.0)
         wait_for_samples(backend, run_id, 400)
         assert chair.stim.stimulating() or wait_for(chair.stim.stimulating)
-        bridge.send_signal(signal.SIGTERM)
+        bridge.send_signal(signal.SIGTERM)  # the bridge alone, as systemd's stop would
         assert bridge.wait(60) == 0
         assert not chair.stim.stimulating() and chair.stim.watchdog_expired == 0
         row = finished(backend, run_id)
@@ -150,6 +151,5 @@ def test_sigterm_mid_run_stops_the_device_and_the_bridge_exits(
         # the device API has no bridge_shutdown yet: the bridge then reports bridge_error
         assert row["stop_cause"] in ("bridge_shutdown", "bridge_error")
     finally:
-        bridge.kill()
-        bridge.wait(10)
+        backend.processes.stop("bridge")
     assert chair.stim.violations == []

@@ -4,9 +4,7 @@ and delivers exactly once, and it never holds up the control loop."""
 from __future__ import annotations
 
 import os
-import signal
 import sqlite3
-import subprocess
 import sys
 import threading
 import time
@@ -19,7 +17,9 @@ import pytest
 from bridge.client import ApiResponse, LinkError
 from bridge.journal import ChunkBuffer, Journal, JournalWriter
 from bridge.uploader import Uploader, backoff_delay_s
-from tests.bridge.conftest import REPO_ROOT, Rig, controlled_plan
+from tests.bridge.rig import Rig, controlled_plan
+from tests.support import REPO_ROOT
+from tests.support.processes import Processes
 
 
 class ContractBackend:
@@ -176,7 +176,7 @@ from bridge.journal import ChunkBuffer, Journal, JournalWriter
 from bridge.plan import RunPlan
 from bridge.runner import Runner
 from bridge.safety import MAX_PW_HOLD_LIMIT_S, SafetyConfig
-from tests.bridge.conftest import controlled_plan
+from tests.bridge.rig import controlled_plan
 clock = MonotonicClock()
 journal = Journal(Path(sys.argv[1]))
 plan_json = controlled_plan(duration_s=30.0)
@@ -200,19 +200,20 @@ def committed_chunks(path: Path) -> int:
         return 0
 
 
-def test_journaled_samples_survive_a_killed_bridge_and_are_delivered(tmp_path: Path) -> None:
+def test_journaled_samples_survive_a_killed_bridge_and_are_delivered(
+        tmp_path: Path, processes: Processes) -> None:
     path = tmp_path / "journal.db"
-    child = subprocess.Popen([sys.executable, "-c", CHILD, str(path)], cwd=REPO_ROOT,
-                             env={**os.environ, "PYTHONPATH": str(REPO_ROOT)})
+    child = processes.start("bridge-child", [sys.executable, "-c", CHILD, str(path)],
+                            {**os.environ, "PYTHONPATH": str(REPO_ROOT)})
     try:
         deadline = time.monotonic() + 60.0
         while committed_chunks(path) < 8:  # 8 chunks of 20 samples: 0.8 s of the run
-            assert child.poll() is None, "the bridge child died on its own"
+            assert child.poll() is None, \
+                f"the bridge child died on its own\n{processes.log('bridge-child')}"
             assert time.monotonic() < deadline, "the child journaled nothing"
             time.sleep(0.05)
     finally:
-        child.send_signal(signal.SIGKILL)
-        child.wait()
+        processes.kill("bridge-child")
     journal = Journal(path)
     assert journal.recover_interrupted() == [1]
     assert journal.recover_interrupted() == []  # already closed

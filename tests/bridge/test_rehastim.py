@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import os
-import signal
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -17,6 +15,7 @@ from bridge.devices import sciencemode2 as sm2
 from bridge.devices.rehastim import EmergencySwitch, RehaStim2Stimulator, StimulatorError
 from tests.bridge.emulators import RUNNING, START_MODE, RehaStim2Emulator, crc8_bitwise
 from tests.support import REPO_ROOT
+from tests.support.processes import Processes
 
 pytest.importorskip("serial")
 
@@ -211,7 +210,7 @@ def test_the_emergency_switch_stops_the_run(emulator: RehaStim2Emulator,
 
 
 def test_a_killed_bridge_stops_stimulating_by_the_devices_watchdog(
-        emulator: RehaStim2Emulator) -> None:
+        emulator: RehaStim2Emulator, processes: Processes) -> None:
     code = ("import sys, time\n"
             "from bridge.devices.rehastim import RehaStim2Stimulator\n"
             "s = RehaStim2Stimulator(sys.argv[1])\n"
@@ -219,18 +218,13 @@ def test_a_killed_bridge_stops_stimulating_by_the_devices_watchdog(
             "s.set_pw_us(200)\n"
             "print('stimulating', flush=True)\n"
             "time.sleep(60)\n")
-    proc = subprocess.Popen([sys.executable, "-c", code, emulator.port], cwd=REPO_ROOT,
-                            stdout=subprocess.PIPE, env={**os.environ, "PYTHONPATH": "."})
-    try:
-        assert proc.stdout is not None and proc.stdout.readline() == b"stimulating\n"
-        assert wait_for(emulator.stimulating, 10.0)
-        proc.send_signal(signal.SIGKILL)  # no stop, no goodbye
-        proc.wait(10)
-        assert wait_for(lambda: not emulator.stimulating(), 10.0)
-        assert emulator.watchdog_expired == 1 and emulator.stops == 1  # only the init's reset
-    finally:
-        proc.kill()
-        proc.wait(10)
+    processes.start("stimulating-child", [sys.executable, "-c", code, emulator.port],
+                    {**os.environ, "PYTHONPATH": str(REPO_ROOT)})
+    processes.wait_log("stimulating-child", "stimulating\n", timeout_s=60.0)
+    assert wait_for(emulator.stimulating, 10.0)
+    processes.kill("stimulating-child")  # no stop, no goodbye
+    assert wait_for(lambda: not emulator.stimulating(), 10.0)
+    assert emulator.watchdog_expired == 1 and emulator.stops == 1  # only the init's reset
     assert emulator.violations == []
 
 
@@ -249,7 +243,7 @@ def test_a_refused_initialisation_stops_the_run_not_the_bridge(
     from bridge.drivers import Device, LatchingStopButton, SimulatedDevice
     from bridge.plan import RunPlan
     from bridge.runner import Runner
-    from tests.bridge.conftest import OFFLINE, controlled_plan
+    from tests.bridge.rig import OFFLINE, controlled_plan
 
     clock = SimulatedClock()
     knee = SimulatedDevice.from_preset("healthy", 3, clock)
@@ -275,7 +269,7 @@ def test_a_device_error_mid_run_ends_the_run_with_bridge_error(
     from bridge.drivers import Device, LatchingStopButton, SimulatedDevice
     from bridge.plan import RunPlan
     from bridge.runner import Runner
-    from tests.bridge.conftest import OFFLINE, controlled_plan
+    from tests.bridge.rig import OFFLINE, controlled_plan
 
     clock = SimulatedClock()
     knee = SimulatedDevice.from_preset("healthy", 3, clock)

@@ -15,7 +15,7 @@ from nmes.protocols import (
     angle_reached_deg,
     execute,
 )
-from tests.bridge.conftest import Rig, controlled_plan
+from tests.bridge.rig import Rig, controlled_plan
 
 
 def open_loop_plan(**overrides: object) -> dict[str, object]:

@@ -20,7 +20,7 @@ from bridge.safety import (
     StopCause,
 )
 from nmes.metrics import LOSS_DURATION_S, tec_s
-from tests.bridge.conftest import FaultyGoniometer, Rig, SlowGoniometer, controlled_plan
+from tests.bridge.rig import FaultyGoniometer, Rig, SlowGoniometer, controlled_plan
 
 TS = 0.005
 

@@ -7,7 +7,7 @@ worker and simulated bridge as subprocesses (see :mod:`tests.browser.stack`).
 
 from __future__ import annotations
 
-from tests.api.conftest import (  # noqa: F401  (fixtures, re-exported for this folder)
+from tests.api.world import (  # noqa: F401  (fixtures of this folder)
     _clean,
     app,
     database_url,

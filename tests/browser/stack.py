@@ -11,21 +11,23 @@ import datetime as dt
 import importlib.util
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import httpx
+import pytest
 from sqlalchemy.orm import sessionmaker
 
 from backend.db import make_engine
 from backend.services import accounts
 from nmes_cli.serve_cmd import migrate
-from tests.support import REPO_ROOT, free_port
+from tests.support import free_port
+from tests.support.processes import Processes
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -47,9 +49,12 @@ class Stack:
 
     tmp: Path
     port: int = field(default_factory=free_port)
-    procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+    processes: Processes = field(init=False)
     ids: dict[str, int] = field(default_factory=dict)
     tokens: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.processes = Processes(self.tmp)
 
     @property
     def url(self) -> str:
@@ -95,28 +100,14 @@ class Stack:
         engine.dispose()
 
     def _spawn(self, name: str, args: list[str]) -> subprocess.Popen[bytes]:
-        log = open(self.tmp / f"{name}.log", "wb")  # noqa: SIM115  (closed with the process)
-        proc = subprocess.Popen(args, cwd=REPO_ROOT, env=self.env(), stdout=log,
-                                stderr=subprocess.STDOUT, start_new_session=True)
-        self.procs[name] = proc
-        return proc
+        return self.processes.start(name, args, self.env())
 
     def start_server(self) -> None:
         """uvicorn on the free port; waits until /healthz answers."""
         self._spawn("server", [sys.executable, "-m", "uvicorn", "backend.app:create_app",
                                "--factory", "--host", "127.0.0.1", "--port", str(self.port),
                                "--log-level", "warning"])
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(f"{self.url}/healthz", timeout=1).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            if self.procs["server"].poll() is not None:
-                break
-            time.sleep(0.2)
-        raise RuntimeError(f"the server did not start: {self.log('server')[-2000:]}")
+        self.processes.wait_http("server", f"{self.url}/healthz", timeout_s=30)
 
     def start_bridge(self, *, preset: str = "sci", seed: int = 3) -> None:
         """The simulated bridge (``nmes bridge --simulated``) with the device's token."""
@@ -133,8 +124,7 @@ class Stack:
 
     def log(self, name: str) -> str:
         """What a process wrote so far."""
-        path = self.tmp / f"{name}.log"
-        return path.read_text(errors="replace") if path.exists() else ""
+        return self.processes.log(name)
 
     def bridge_stop_times(self) -> dict[int, float]:
         """Wall-clock time (epoch s) at which the bridge logged each run's stop request."""
@@ -147,17 +137,29 @@ class Stack:
         return out
 
     def stop(self) -> None:
-        """SIGINT (bridge drains its uploads), then SIGTERM, then SIGKILL."""
-        for name in ("bridge", "worker", "server"):
-            proc = self.procs.get(name)
-            if proc is None or proc.poll() is not None:
-                continue
-            os.killpg(proc.pid, signal.SIGINT if name == "bridge" else signal.SIGTERM)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(timeout=5)
+        """Bridge (SIGINT: it drains its uploads), worker, server (SIGTERM); then SIGKILL."""
+        self.processes.stop_all(timeout_s=10)
+
+
+def running_stack(tmp_path_factory: pytest.TempPathFactory, name: str, *,
+                  bridge: str | None = None, worker: bool = False) -> Iterator[Stack]:
+    """The body of a test module's ``stack`` fixture: a migrated, seeded :class:`Stack` with
+    its server, the simulated bridge of preset ``bridge`` (seed 3; none if ``None``) and
+    ``nmes worker`` if ``worker`` (and this build has it); stopped at the end. Skips without
+    Debian's chromium."""
+    if not Path(CHROMIUM).exists():
+        pytest.skip(f"needs Debian's chromium at {CHROMIUM}")
+    st = Stack(tmp_path_factory.mktemp(name))
+    try:
+        st.migrate_and_seed()
+        st.start_server()
+        if bridge is not None:
+            st.start_bridge(preset=bridge, seed=3)
+        if worker and has_worker_command():
+            st.start_worker()
+        yield st
+    finally:
+        st.stop()
 
 
 def new_page(browser: Any, *, width: int = 1280, height: int = 800) -> Any:

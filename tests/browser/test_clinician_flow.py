@@ -1,11 +1,13 @@
 """Playwright in Debian's chromium against the real server, a real worker and a simulated bridge.
 
-Screenshots of every step go to ``var/ui-screenshots/<test name>/`` (printed at the end of
-each test) so that a person can look at them.
+Screenshots of every step go to ``$NMES_UI_SCREENSHOTS/<test name>/`` when that variable
+names a folder, else to ``ui-screenshots/<test name>/`` under pytest's temp dir (printed at the
+end of each test) so that a person can look at them; never into the checkout.
 """
 
 from __future__ import annotations
 
+import os
 import re
 from collections.abc import Iterator
 from pathlib import Path
@@ -14,7 +16,6 @@ from typing import Any
 import pytest
 
 from tests.browser.stack import (
-    REPO_ROOT,
     RUN_TIMEOUT_MS,
     Stack,
     api_client,
@@ -24,27 +25,19 @@ from tests.browser.stack import (
     launch_browser,
     login,
     new_page,
+    running_stack,
     wait_run_end,
 )
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 playwright_api = pytest.importorskip("playwright.sync_api")
-SHOTS_ROOT = REPO_ROOT / "var" / "ui-screenshots"
+SHOTS_ENV = "NMES_UI_SCREENSHOTS"
 
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     """Server + simulated SCI bridge (+ worker when this build has ``nmes worker``)."""
-    if not Path("/usr/bin/chromium").exists():
-        pytest.skip("needs Debian's chromium at /usr/bin/chromium")
-    st = Stack(tmp_path_factory.mktemp("ui-stack"))
-    st.migrate_and_seed()
-    st.start_server()
-    st.start_bridge(preset="sci", seed=3)
-    if has_worker_command():
-        st.start_worker()
-    yield st
-    st.stop()
+    yield from running_stack(tmp_path_factory, "ui-stack", bridge="sci", worker=True)
 
 
 @pytest.fixture(scope="module")
@@ -55,11 +48,18 @@ def browser(stack: Stack) -> Iterator[Any]:
         b.close()
 
 
-class Shots:
-    """Numbered full-page screenshots of one test."""
+@pytest.fixture(scope="session")
+def shots_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Folder of the screenshots: ``$NMES_UI_SCREENSHOTS``, else one under pytest's temp dir."""
+    chosen = os.environ.get(SHOTS_ENV)
+    return Path(chosen) if chosen else tmp_path_factory.mktemp("ui-screenshots")
 
-    def __init__(self, name: str) -> None:
-        self.dir = SHOTS_ROOT / name
+
+class Shots:
+    """Numbered full-page screenshots of one test, in ``root / name``."""
+
+    def __init__(self, root: Path, name: str) -> None:
+        self.dir = root / name
         self.dir.mkdir(parents=True, exist_ok=True)
         for old in self.dir.glob("*.png"):
             old.unlink()
@@ -175,11 +175,12 @@ def do_controlled(page: Any, shots: Shots) -> None:
     shots(page, "session_closed")
 
 
-def test_other_clinic_cannot_reach_the_patient(stack: Stack, browser: Any) -> None:
+def test_other_clinic_cannot_reach_the_patient(stack: Stack, browser: Any,
+                                                shots_root: Path) -> None:
     owner = api_client(stack, "clin_a")
     patient = owner.post("/api/v1/patients", json={"code": "X9", "condition": "sci"}).json()
     session = owner.post(f"/api/v1/patients/{patient['id']}/sessions", json={}).json()
-    shots = Shots("other_clinic")
+    shots = Shots(shots_root, "other_clinic")
     page = new_page(browser)
     login(page, stack, "clin_b")
     assert "X9" not in page.inner_text("#patient-table")
@@ -192,12 +193,12 @@ def test_other_clinic_cannot_reach_the_patient(stack: Stack, browser: Any) -> No
     print(f"screenshots: {shots.dir}")
 
 
-def test_one_click_one_run_and_stop_shown_from_the_live_stream(stack: Stack,
-                                                               browser: Any) -> None:
+def test_one_click_one_run_and_stop_shown_from_the_live_stream(stack: Stack, browser: Any,
+                                                               shots_root: Path) -> None:
     """A double click plans one run; STOP (click, then Escape) reaches the bridge and the
     page shows the end, pushed by the live stream, with its cause in words."""
     _, sid = controlled_session(stack)
-    shots = Shots("stop_button")
+    shots = Shots(shots_root, "stop_button")
     page = new_page(browser)
     login(page, stack, "clin_a")
     page.goto(f"{stack.url}/sessions/{sid}")
@@ -262,8 +263,8 @@ def check_lazy_run_plots(page: Any) -> None:
 
 
 @pytest.mark.skipif(not has_worker_command(), reason="needs `nmes worker` (workers/)")
-def test_two_sessions_and_admin_history(stack: Stack, browser: Any) -> None:
-    shots = Shots("two_sessions")
+def test_two_sessions_and_admin_history(stack: Stack, browser: Any, shots_root: Path) -> None:
+    shots = Shots(shots_root, "two_sessions")
     page = new_page(browser)
     login(page, stack, "clin_a")
     shots(page, "patients")

@@ -10,7 +10,7 @@ from sqlalchemy.orm import Session
 
 from backend.models import Job, Run, TherapySession
 from backend.services import modeling, runs, sessions
-from tests.api.conftest import World
+from tests.api.world import World
 
 
 def test_anonymous_page_shows_the_login_form_with_401(world: World) -> None:

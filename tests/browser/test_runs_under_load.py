@@ -12,7 +12,6 @@ import re
 import subprocess
 import sys
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import pytest
@@ -25,8 +24,10 @@ from tests.browser.stack import (
     launch_browser,
     login,
     new_page,
+    running_stack,
     wait_run_end,
 )
+from tests.support.processes import Processes
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 playwright_api = pytest.importorskip("playwright.sync_api")
@@ -37,24 +38,14 @@ BURN = "import time\nend = time.monotonic() + 600\nwhile time.monotonic() < end:
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     """Server + the healthy simulated bridge of the demo (no worker: no job is needed)."""
-    if not Path("/usr/bin/chromium").exists():
-        pytest.skip("needs Debian's chromium at /usr/bin/chromium")
-    st = Stack(tmp_path_factory.mktemp("load-stack"))
-    st.migrate_and_seed()
-    st.start_server()
-    st.start_bridge(preset="healthy", seed=3)
-    yield st
-    st.stop()
+    yield from running_stack(tmp_path_factory, "load-stack", bridge="healthy")
 
 
 @pytest.fixture
-def cpu_load() -> Iterator[list[subprocess.Popen[bytes]]]:
+def cpu_load(processes: Processes) -> list[subprocess.Popen[bytes]]:
     """Processes that burn a core each (at most 10 min), ended after the test."""
-    procs = [subprocess.Popen([sys.executable, "-c", BURN]) for _ in range(BURNERS)]
-    yield procs
-    for p in procs:
-        p.kill()
-        p.wait(10)
+    return [processes.start(f"burner{i}", [sys.executable, "-c", BURN])
+            for i in range(BURNERS)]
 
 
 def test_two_60_s_runs_complete_while_the_machine_is_loaded(stack: Stack, cpu_load: Any) -> None:

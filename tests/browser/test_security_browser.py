@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
 import pytest
 
-from tests.browser.stack import PASSWORD, Stack, launch_browser
+from tests.browser.stack import PASSWORD, Stack, launch_browser, running_stack
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 playwright_api = pytest.importorskip("playwright.sync_api")
@@ -24,13 +23,7 @@ OFF_SITE_NEXT = ["/%5Cexample.invalid/x", "/%09/example.invalid/x", "//example.i
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     """The server alone (no bridge or worker is needed here)."""
-    if not Path("/usr/bin/chromium").exists():
-        pytest.skip("needs Debian's chromium at /usr/bin/chromium")
-    st = Stack(tmp_path_factory.mktemp("security-stack"))
-    st.migrate_and_seed()
-    st.start_server()
-    yield st
-    st.stop()
+    yield from running_stack(tmp_path_factory, "security-stack")
 
 
 @pytest.fixture(scope="module")

@@ -16,6 +16,7 @@ from tests.browser.stack import (
     launch_browser,
     login,
     new_page,
+    running_stack,
     wait_run_end,
 )
 
@@ -26,14 +27,7 @@ playwright_api = pytest.importorskip("playwright.sync_api")
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     """Server + simulated SCI bridge (no worker: no job is needed)."""
-    if not Path("/usr/bin/chromium").exists():
-        pytest.skip("needs Debian's chromium at /usr/bin/chromium")
-    st = Stack(tmp_path_factory.mktemp("report-stack"))
-    st.migrate_and_seed()
-    st.start_server()
-    st.start_bridge(preset="sci", seed=3)
-    yield st
-    st.stop()
+    yield from running_stack(tmp_path_factory, "report-stack", bridge="sci")
 
 
 def test_rated_session_prints_and_back_after_logout_shows_nothing(

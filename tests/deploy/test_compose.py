@@ -28,7 +28,7 @@ from sqlalchemy.engine import make_url
 
 from backend.settings import Settings
 from nmes_cli.main import build_parser
-from tests.deploy.conftest import REPO_ROOT
+from tests.support import REPO_ROOT
 from workers.config import WorkerSettings
 
 COMPOSE = REPO_ROOT / "docker-compose.yml"

@@ -17,8 +17,8 @@ from sqlalchemy.exc import IntegrityError
 from backend import logs
 from backend.db import make_engine, make_sessionmaker
 from backend.services import accounts, patients
-from tests.deploy.conftest import Processes, base_env, nmes
 from tests.support import free_port
+from tests.support.processes import Processes, base_env, nmes
 
 CODE = "ZQ7731"  # a patient code that must never reach a log
 
@@ -151,6 +151,7 @@ def test_bad_settings_are_refused() -> None:
         logs.log_config("LOUD", "json")
 
 
+@pytest.mark.slow  # nmes serve as a process
 def test_nmes_serve_writes_json_lines_without_the_search_terms(
         processes: Processes, tmp_path: Path) -> None:
     """The real server: access and startup lines are JSON; a patient search leaves no code."""

@@ -10,8 +10,8 @@ import pytest
 from sqlalchemy import inspect
 
 from backend.db import make_engine
-from tests.deploy.conftest import REPO_ROOT, Processes, base_env, nmes
-from tests.support import free_port
+from tests.support import REPO_ROOT, free_port
+from tests.support.processes import Processes, base_env, nmes
 
 
 @pytest.mark.parametrize("command", [["serve", "--no-migrate"], ["migrate"],
@@ -40,6 +40,7 @@ def test_production_refuses_a_short_secret(command: list[str], tmp_path: Path) -
     assert not (tmp_path / "x.sqlite3").exists()  # nothing was created or migrated
 
 
+@pytest.mark.slow  # nmes serve and nmes migrate as processes
 def test_the_api_with_no_migrate_leaves_the_schema_to_nmes_migrate(
         processes: Processes, tmp_path: Path) -> None:
     url = f"sqlite:///{tmp_path / 'prod.sqlite3'}"

@@ -26,8 +26,8 @@ from backend.auth import CSRF_COOKIE, CSRF_HEADER, SESSION_COOKIE
 from backend.db import make_engine, make_sessionmaker
 from backend.services import accounts, exchange, patients, runs, sessions
 from nmes import paper
-from tests.deploy.conftest import Processes, base_env, nmes
 from tests.support import free_port
+from tests.support.processes import Processes, base_env, nmes
 
 pytestmark = [pytest.mark.postgres, pytest.mark.slow]
 

@@ -12,8 +12,8 @@ import httpx
 import pytest
 
 from nmes_cli.demo_cmd import SEEDED_LINE
-from tests.deploy.conftest import REPO_ROOT, base_env, nmes
 from tests.support import free_port
+from tests.support.processes import Processes, base_env, nmes
 
 pytestmark = pytest.mark.slow
 
@@ -70,33 +70,16 @@ def _ignore_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _wait_for(proc: subprocess.Popen[bytes], log: Path, text: str,
-              timeout_s: float = START_TIMEOUT_S) -> str:
-    """Everything the demo printed once ``text`` is in it (AssertionError if it ends first)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        printed = log.read_text(errors="replace")
-        if text in printed:
-            return printed
-        if proc.poll() is not None:
-            break
-        time.sleep(0.5)
-    proc.kill()
-    raise AssertionError(f"nmes demo never printed {text!r}:\n{log.read_text(errors='replace')}")
-
-
-def _start(data_dir: Path, port: int, log: Path, *, sigint_ignored: bool = False
-           ) -> tuple[subprocess.Popen[bytes], str]:
-    """Start ``nmes demo`` and wait for its banner; (process, everything it printed).
+def _start(processes: Processes, name: str, data_dir: Path, port: int, *,
+           sigint_ignored: bool = False) -> tuple[subprocess.Popen[bytes], str]:
+    """Start ``nmes demo`` as process ``name`` and wait for its banner; (process, everything it
+    printed).
 
     ``sigint_ignored``: as a shell starts a background job (``make demo &``).
     """
-    out = open(log, "wb")  # noqa: SIM115  (closed with the process)
-    proc = subprocess.Popen(nmes("demo", "--data-dir", str(data_dir), "--port", str(port)),
-                            cwd=REPO_ROOT, env=base_env(), stdin=subprocess.DEVNULL, stdout=out,
-                            stderr=subprocess.STDOUT,
-                            preexec_fn=_ignore_sigint if sigint_ignored else None)
-    return proc, _wait_for(proc, log, "Ctrl-C stops")
+    proc = processes.start(name, nmes("demo", "--data-dir", str(data_dir), "--port", str(port)),
+                           base_env(), preexec_fn=_ignore_sigint if sigint_ignored else None)
+    return proc, processes.wait_log(name, "Ctrl-C stops", START_TIMEOUT_S)
 
 
 def _interrupt(proc: subprocess.Popen[bytes]) -> tuple[int, list[int]]:
@@ -114,9 +97,10 @@ def _login(client: httpx.Client, printed: str, role: str) -> dict[str, str]:
     return dict(r.json()["user"])
 
 
-def test_demo_serves_the_seeded_clinic_and_ctrl_c_stops_everything(tmp_path: Path) -> None:
+def test_demo_serves_the_seeded_clinic_and_ctrl_c_stops_everything(
+        processes: Processes, tmp_path: Path) -> None:
     data_dir, port = tmp_path / "demo", free_port()
-    proc, printed = _start(data_dir, port, tmp_path / "demo-1.log")
+    proc, printed = _start(processes, "demo-1", data_dir, port)
     try:
         url = READY_LINE.search(printed)
         assert url is not None, printed
@@ -128,7 +112,7 @@ def test_demo_serves_the_seeded_clinic_and_ctrl_c_stops_everything(tmp_path: Pat
             ready = client.get("/readyz")
             assert ready.status_code == 200 and ready.json()["status"] == "ok"
             assert _login(client, printed, "clinician")["role"] == "clinician"
-            printed = _wait_for(proc, tmp_path / "demo-1.log", SEEDED_LINE, SEED_TIMEOUT_S)
+            printed = processes.wait_log("demo-1", SEEDED_LINE, SEED_TIMEOUT_S)
             by_code = {p["code"]: p for p in client.get("/api/v1/patients").json()["items"]}
             assert set(by_code) == {"H1", "H2", "P1", "P2"}
             h1 = by_code["H1"]["id"]
@@ -156,19 +140,19 @@ def test_demo_serves_the_seeded_clinic_and_ctrl_c_stops_everything(tmp_path: Pat
             assert devices[0]["last_seen_at"], devices
     finally:
         code, children = _interrupt(proc)
-    assert code == 0, (tmp_path / "demo-1.log").read_text()
+    assert code == 0, processes.log("demo-1")
     assert len(children) >= 3, children  # API, worker, bridge
     assert not _still_alive(children)
     # The seeded patients' next-session jobs start right after seeding: a worker still inside
     # one when Ctrl-C comes is killed after its grace (acks_late redelivers the job on the next
     # start, docs/workers.md); the API and the bridge must stop cleanly.
     stopped = re.search(r"stopped: api \(exit 0\), worker \(exit (0|-9)\), bridge \(exit 0\)",
-                        (tmp_path / "demo-1.log").read_text())
-    assert stopped is not None, (tmp_path / "demo-1.log").read_text()
+                        processes.log("demo-1"))
+    assert stopped is not None, processes.log("demo-1")
 
     # a second start reuses the data: no new simulation, the same patients; Ctrl-C works
     # even when the demo was started with SIGINT ignored
-    proc, printed = _start(data_dir, port, tmp_path / "demo-2.log", sigint_ignored=True)
+    proc, printed = _start(processes, "demo-2", data_dir, port, sigint_ignored=True)
     try:
         assert "seeded before" in printed and "being simulated" not in printed
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:

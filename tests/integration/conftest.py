@@ -1,161 +1,13 @@
-"""Fixtures of the integration tests: a database, a broker and real worker processes.
-
-Two stacks: ``embedded`` (SQLite file + Celery's filesystem broker, the default with nothing
-configured) and ``pg_redis`` (PostgreSQL from ``NMES_TEST_DATABASE_URL`` + Redis db 7 on
-127.0.0.1, or ``NMES_TEST_REDIS_URL``, marked ``postgres``). Each test gets a fresh database at
-``alembic upgrade head``, a queue name of its own (so tests on the shared Redis db never see
-each other's messages), and workers started as subprocesses (``nmes worker --pool solo``)
-that are stopped at the end.
-Models are trained with a small identification configuration to keep the tier quick; the
-production path uses ``"default"``.
-"""
+"""Fixtures of the integration tests: the stacks of :mod:`tests.integration.stack`."""
 
 from __future__ import annotations
 
-import json
-import os
-import signal
-import subprocess
-import time
-import uuid
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
-from alembic import command
-from sqlalchemy.orm import Session, sessionmaker
 
-from backend.db import make_engine, make_sessionmaker
-from backend.models import Job
-from tests.support import PG_ENV, alembic_config, create_pg_database, drop_pg_database
-from workers import app as worker_app
-from workers import db as worker_db
-from workers.config import WorkerSettings
-from workers.embedded import start_worker, stop_worker
-
-REDIS_TEST_URL = os.environ.get("NMES_TEST_REDIS_URL", "redis://127.0.0.1:6379/7")
-"""The Redis of the ``pg_redis`` stack (db 7 unless ``NMES_TEST_REDIS_URL`` says otherwise)."""
-FINAL = ("succeeded", "failed", "cancelled")
-FAST_CONFIG = {"name": "test-fast", "hidden_units": 8, "max_epochs": 5, "lbfgs_iter": 10}
-"""A small one-step network: trains in seconds; enough to exercise the path."""
-
-
-@dataclass
-class Stack:
-    """A database, a broker, the settings of workers and of this process, started workers."""
-
-    name: str
-    database_url: str
-    env: dict[str, str]
-    tmp: Path
-    factory: sessionmaker[Session]
-    procs: list[subprocess.Popen[bytes]] = field(default_factory=list)
-
-    def start_worker(self, name: str = "w") -> subprocess.Popen[bytes]:
-        """A worker subprocess (solo pool) on this stack."""
-        proc = start_worker(self.env, pool="solo", hostname=f"{name}-{uuid.uuid4().hex[:6]}@%h",
-                            log_path=str(self.tmp / f"worker-{name}.log"))
-        self.procs.append(proc)
-        return proc
-
-    def kill(self, proc: subprocess.Popen[bytes]) -> None:
-        """SIGKILL a worker (its whole process group), as a crash would."""
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-
-    def logs(self) -> str:
-        """Every worker log, for failure messages."""
-        return "\n".join(p.read_text(errors="replace")[-4000:]
-                         for p in sorted(self.tmp.glob("worker-*.log")))
-
-    def job(self, job_id: int) -> Job:
-        """A fresh read of a job row."""
-        with self.factory() as db:
-            job = db.get(Job, job_id)
-            assert job is not None
-            db.expunge(job)
-            return job
-
-    def wait(self, job_id: int, *, until: Callable[[Job], bool] | None = None,
-             timeout_s: float = 240.0, seen: list[tuple[str, str]] | None = None) -> Job:
-        """Poll a job until ``until`` holds (default: a final state); record what was seen."""
-        until = until or (lambda j: j.state in FINAL)
-        deadline = time.monotonic() + timeout_s
-        while True:
-            job = self.job(job_id)
-            if seen is not None:
-                point = (job.state, str(job.progress.get("phase")))
-                if not seen or seen[-1] != point:
-                    seen.append(point)
-            if until(job):
-                return job
-            if time.monotonic() > deadline:
-                raise AssertionError(f"job {job_id} is {job.state} ({job.progress}) after "
-                                     f"{timeout_s:g} s\n{self.logs()}")
-            time.sleep(0.2)
-
-
-def _redis_cleanup(queue: str) -> None:
-    import redis
-
-    client = redis.Redis.from_url(REDIS_TEST_URL)
-    # only this test's keys: its queue (priority sub-queues) and bindings, never a flush
-    keys = [k for pattern in (f"{queue}*", f"_kombu.binding.{queue}",
-                              f"_kombu.binding_permanent.{queue}")
-            for k in client.scan_iter(match=pattern)]
-    if keys:
-        client.delete(*keys)
-    client.close()
-
-
-STACKS = [
-    pytest.param("embedded", id="embedded"),
-    pytest.param("pg_redis", id="pg_redis", marks=pytest.mark.postgres),
-]
-
-
-def make_stack(name: str, tmp: Path, worker_id: str, extra_env: dict[str, str] | None = None
-               ) -> Iterator[Stack]:
-    """Build a stack, configure this process for it, stop its workers afterwards."""
-    queue = f"nmes-test-{uuid.uuid4().hex[:10]}"
-    pg_name = f"nmes_int_{worker_id}_{os.getpid()}_{uuid.uuid4().hex[:6]}"
-    base_pg = os.environ.get(PG_ENV, "")
-    if name == "embedded":
-        url = f"sqlite:///{tmp / 'nmes.sqlite3'}"
-        broker: dict[str, str] = {}
-    else:
-        url = create_pg_database(base_pg, pg_name)
-        broker = {"CELERY_BROKER_URL": REDIS_TEST_URL}
-    env = {"DATABASE_URL": url, "NMES_DATA_DIR": str(tmp / "data"), "NMES_QUEUE": queue,
-           "NMES_JOB_LEASE_S": "4", "NMES_SWEEP_INTERVAL_S": "1",
-           "NMES_PROGRESS_INTERVAL_S": "0.2", "NMES_TRAINING_CONFIG": json.dumps(FAST_CONFIG),
-           "NMES_REQUEUE_AFTER_S": "600", "REDIS_URL": "", "CELERY_BROKER_URL": "",
-           **broker, **(extra_env or {})}
-    command.upgrade(alembic_config(url), "head")
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    worker_db.reset()
-    worker_app.configure(WorkerSettings())
-    engine = make_engine(url)
-    stack = Stack(name, url, env, tmp, make_sessionmaker(engine))
-    try:
-        yield stack
-    finally:
-        for proc in stack.procs:
-            stop_worker(proc, timeout_s=10)
-        engine.dispose()
-        worker_db.reset()
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-        worker_app.configure(WorkerSettings())
-        if name == "pg_redis":
-            _redis_cleanup(queue)
-            drop_pg_database(base_pg, pg_name)
+from tests.integration.stack import STACKS, Stack, make_stack
 
 
 @pytest.fixture(params=STACKS)
@@ -168,11 +20,3 @@ def stack(request: pytest.FixtureRequest, tmp_path: Path, worker_id: str) -> Ite
 def embedded(tmp_path: Path, worker_id: str) -> Iterator[Stack]:
     """The embedded stack only (no worker needed, or behaviour that is the same on both)."""
     yield from make_stack("embedded", tmp_path, worker_id)
-
-
-def count(factory: sessionmaker[Session], stmt: Any) -> int:
-    """``SELECT count(*)`` of a statement's rows."""
-    from sqlalchemy import func, select
-
-    with factory() as db:
-        return int(db.scalar(select(func.count()).select_from(stmt.subquery())) or 0)

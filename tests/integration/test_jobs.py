@@ -6,6 +6,8 @@ from __future__ import annotations
 import datetime as dt
 import json
 from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
 
 import pytest
 from sqlalchemy import select, update
@@ -16,7 +18,7 @@ from backend.models import Job, ModelVersion, Patient, utcnow
 from backend.services import jobs, modeling
 from nmes.plant import VirtualKnee
 from tests.integration import seeding
-from tests.integration.conftest import Stack, count
+from tests.integration.stack import Stack, count, make_stack
 from workers import db as worker_db
 from workers import steps
 from workers.attempt import JobAttempt, JobCancelled, LeaseLost
@@ -24,10 +26,13 @@ from workers.config import WorkerSettings, celery_config
 from workers.sweeper import sweep
 
 
-@pytest.fixture
-def patient(embedded: Stack) -> Iterator[Patient]:
-    """A patient with one session (identification, tuned and empirical runs), no jobs."""
-    with embedded.factory() as db:
+@pytest.fixture(scope="module")
+def seeded(tmp_path_factory: pytest.TempPathFactory, worker_id: str) -> tuple[Path, int]:
+    """A database at head with a patient with one session (identification, tuned and empirical
+    runs) and no jobs, simulated once for the module; (its file, the patient's id)."""
+    tmp = tmp_path_factory.mktemp("seeded")
+    with contextmanager(make_stack)("embedded", tmp, worker_id) as stack, \
+            stack.factory() as db:
         clinic = seeding.seed_clinic(db)
         p = seeding.new_patient(db, clinic, "J1")
         history = seeding.History(patient_id=p.id)
@@ -36,8 +41,23 @@ def patient(embedded: Stack) -> Iterator[Patient]:
         for job in db.scalars(select(Job).where(Job.state == "queued")):
             modeling.cancel_job(db, job=job)
         db.commit()
+        return tmp / "nmes.sqlite3", p.id
+
+
+@pytest.fixture
+def embedded(tmp_path: Path, worker_id: str, seeded: tuple[Path, int]) -> Iterator[Stack]:
+    """The embedded stack on this test's copy of the module's seeded database."""
+    yield from make_stack("embedded", tmp_path, worker_id, template=seeded[0])
+
+
+@pytest.fixture
+def patient(embedded: Stack, seeded: tuple[Path, int]) -> Patient:
+    """The seeded patient (detached from its session)."""
+    with embedded.factory() as db:
+        p = db.get(Patient, seeded[1])
+        assert p is not None
         db.expunge(p)
-        yield p
+        return p
 
 
 def _enqueue(db: Session, patient: Patient, **params: object) -> Job:
@@ -171,6 +191,7 @@ def test_a_cancel_before_the_store_stores_nothing(embedded: Stack, patient: Pati
         a.training_progress(0, 1.0)
 
 
+@pytest.mark.slow  # two trainings (inline); tests/integration/test_workers.py runs them in workers
 def test_a_second_attempt_finds_the_first_attempts_model(embedded: Stack,
                                                          patient: Patient) -> None:
     with embedded.factory() as db:

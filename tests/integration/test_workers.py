@@ -11,7 +11,7 @@ from backend.models import Job, ModelVersion, Patient, TherapySession, TuningRec
 from backend.services import flows, jobs, modeling, sessions
 from nmes.plant import VirtualKnee
 from tests.integration import seeding
-from tests.integration.conftest import Stack, count
+from tests.integration.stack import Stack, count
 from workers import steps
 
 pytestmark = pytest.mark.slow
@@ -167,7 +167,7 @@ def test_worker_killed_during_training_the_job_completes_once(stack: Stack) -> N
 
 def seeding_config() -> dict[str, object]:
     """The fast identification configuration of the tests."""
-    from tests.integration.conftest import FAST_CONFIG
+    from tests.integration.stack import FAST_CONFIG
 
     return dict(FAST_CONFIG)
 

@@ -115,6 +115,7 @@ def test_rho_tests_run_on_a_foreign_plant(plant_module: str) -> None:
     assert recordings
 
 
+@pytest.mark.slow  # a quick study on a foreign plant; the protocol and rho tests on it stay fast
 def test_the_quick_cohort_runs_on_a_plant_written_here(plant_module: str) -> None:
     subjects = cohort(0, quick=True)
     study = run_study(subjects, workers=1, options=TINY_OPTIONS, plant=f"{plant_module}:make")

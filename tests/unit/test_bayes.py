@@ -229,6 +229,7 @@ def test_model_prior_simulates_the_gains_on_the_model():
     assert np.all((out.in_band_fraction >= 0) & (out.in_band_fraction <= 1))
 
 
+@pytest.mark.slow  # trains an ensemble
 def test_an_ensemble_prior_reports_the_members_spread():
     from tests.unit.test_simulation import first_order_model
 

@@ -29,6 +29,7 @@ def runs() -> list:
     return [synthetic_run(1, 8.0), synthetic_run(2, 8.0)]
 
 
+@pytest.mark.slow  # trains three ensembles
 def test_members_differ_and_one_seed_gives_one_ensemble(runs: list) -> None:
     a = train_ensemble(runs, SMALL_FREE, seed=3, members=3)
     b = train_ensemble(runs, SMALL_FREE, seed=3, members=3)
@@ -84,6 +85,7 @@ def _shifted(model: NarxMlp, deg: float) -> NarxMlp:
     return dataclasses.replace(model, b2=model.b2 + deg / model.y_std)
 
 
+@pytest.mark.slow  # two IGA tunings on ensembles
 def test_tuner_reports_and_pays_for_disagreement() -> None:
     model = first_order_model()
     same = tune_iga([model, model], "step", seed=1, **PW)
@@ -102,6 +104,7 @@ def test_tuner_reports_and_pays_for_disagreement() -> None:
     assert c.cost == pytest.approx(c.cost_mean + 1.0 * c.cost_std)
 
 
+@pytest.mark.slow  # an IGA tuning on an ensemble
 def test_simulate_gains_is_what_the_tuner_ranks() -> None:
     model = first_order_model()
     res = tune_iga([model, _shifted(model, 3.0)], "sine", seed=2, **PW)
@@ -128,6 +131,7 @@ def test_closed_loop_segments_are_short_safe_rise_runs() -> None:
         closed_loop_segments(150.0, 900.0, "healthy")
 
 
+@pytest.mark.slow  # trains an ensemble through the CLI, then tunes with it
 def test_identify_writes_the_ensemble_that_tune_and_simulate_read(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import json

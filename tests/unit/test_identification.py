@@ -144,6 +144,7 @@ def test_paper_config_is_the_papers_network() -> None:
     assert cfg.ts_s == 0.02
 
 
+@pytest.mark.slow  # three trainings
 def test_same_seed_same_model_other_seed_other_model() -> None:
     runs = [synthetic_run(1, 6.0), synthetic_run(2, 6.0)]
     for cfg in (SMALL, SMALL_FREE):
@@ -177,6 +178,7 @@ def test_progress_reports_a_falling_loss_and_can_cancel() -> None:
     assert calls == [0, 1]
 
 
+@pytest.mark.slow  # trains with restarts twice
 def test_restarts_keep_the_best_validated_network_deterministically() -> None:
     runs = [synthetic_run(1, 8.0)]
     cfg = dataclasses.replace(SMALL_FREE, restarts=3)
@@ -237,6 +239,7 @@ the old bar (2 deg at 6 epochs with early stopping) failed on one CPU's rounding
 CPU's floating point is a different draw from that spread, and the bar must clear all of it."""
 
 
+@pytest.mark.slow  # a training long enough to learn the rest anchors
 def test_rest_anchors_teach_the_leg_at_rest_without_stimulation() -> None:
     # No validation split: early stopping would keep the epoch that best fits the stimulated
     # validation data, which may be one before the anchors are learned (seed 14: 17 deg).

@@ -54,6 +54,8 @@ def test_the_layers_hold_on_the_checkout() -> None:
     ("backend.services.sessions", "from backend.services import flows",
      "no import circle"),
 ])
+# lint-imports on a copy of the tree per contract; make lint runs the contracts on the checkout
+@pytest.mark.slow
 def test_a_violation_breaks_its_contract(copy: Path, module: str, line: str,
                                          contract: str) -> None:
     original = (copy / (module.replace(".", "/") + ".py")).read_text()

@@ -35,19 +35,25 @@ PAPER = {
 }
 
 
-def nmes_metrics_json(path: Path) -> dict[str, Any]:
-    out = subprocess.run([sys.executable, "-m", "nmes_cli.main", "metrics", "--json", str(path)],
-                         check=True, capture_output=True, text=True).stdout
+def nmes_metrics_json(path: Path, capsys: pytest.CaptureFixture[str]) -> dict[str, Any]:
+    """What ``nmes metrics --json PATH`` prints (in this process: the command's own process
+    is :func:`test_nmes_metrics_names_the_bad_line`'s)."""
+    from nmes_cli.main import main
+
+    capsys.readouterr()
+    assert main(["metrics", "--json", str(path)]) == 0
+    out = capsys.readouterr().out
     assert len(out.strip().splitlines()) == 1  # exactly one JSON object
     return json.loads(out)  # type: ignore[no-any-return]
 
 
 @pytest.mark.parametrize("name", sorted(PAPER))
 def test_nmes_metrics_reproduces_index_and_paper(
-    name: str, recordings_dir: Path, recordings_index: list[dict[str, Any]]
+    name: str, recordings_dir: Path, recordings_index: list[dict[str, Any]],
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     entry = next(e for e in recordings_index if e["file"] == name)
-    got = nmes_metrics_json(recordings_dir / name)
+    got = nmes_metrics_json(recordings_dir / name, capsys)
     paper_rmse, paper_tec, paper_op = PAPER[name]
     assert set(got) == {"reference", "rmse_deg", "tec_s", "avstd_op_deg", "duration_s"}
     assert got["reference"] == entry["trajectory"]

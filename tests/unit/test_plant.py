@@ -178,6 +178,7 @@ def test_no_tremor_without_stimulation() -> None:
     assert tremor_rms_deg(knee, 2.0) == 0.0
 
 
+@pytest.mark.slow  # minutes of simulated knee at 1 kHz
 def test_spasms_follow_a_seeded_schedule() -> None:
     knees = [VirtualKnee.from_preset("sci", 9) for _ in range(2)]
     for knee in knees:

@@ -21,6 +21,7 @@ def test_spearman_with_ties() -> None:
     assert np.isnan(spearman_corr([1, 2, 3], [7, 7, 7]))
 
 
+@pytest.mark.slow  # a study session with the ranking check on plant copies
 def test_ranking_check_runs_on_copies_and_is_reported() -> None:
     options = replace(TINY_OPTIONS, ranking_sets=4)
     checked = simulate_session(HillKnee.from_preset("sci", 5), subject="P9", session_index=0,

@@ -136,6 +136,7 @@ def test_fast_path_costs_within_tolerance_of_reference(model: NarxMlp, reference
     assert fast.pw_us.shape == ref.pw_us.shape
 
 
+@pytest.mark.slow  # compiles and runs the float64 fast path on a large model
 def test_ill_conditioned_model_runs_the_fast_path_in_float64() -> None:
     # 100 least-squares tanh features: large cancelling output weights, float32 loses ~0.01 deg
     model = first_order_model(hidden=100)

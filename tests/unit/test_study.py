@@ -130,6 +130,9 @@ def _roles(outcome: SessionOutcome) -> list[str]:
     return [r.role for r in outcome.recordings]
 
 
+# two whole sessions of the study's pipeline (module fixture): about 20 s on an idle 2-core
+# machine; tests/unit/test_pipeline.py covers the pipeline fast
+@pytest.mark.slow
 def test_session_roles_follow_the_protocol(sci_history: list[SessionOutcome]) -> None:
     first, later = sci_history
     controlled = {"tuned", "empirical"}
@@ -156,6 +159,9 @@ def test_session_roles_follow_the_protocol(sci_history: list[SessionOutcome]) ->
     assert first.empirical == EMPIRICAL_GAINS[0] and later.empirical == EMPIRICAL_GAINS[1]
 
 
+# two whole sessions of the study's pipeline (module fixture): about 20 s on an idle 2-core
+# machine; tests/unit/test_pipeline.py covers the pipeline fast
+@pytest.mark.slow
 def test_later_sessions_train_on_identification_and_tuned_runs_only(
         sci_history: list[SessionOutcome]) -> None:
     first, later = sci_history
@@ -171,6 +177,9 @@ def test_later_sessions_train_on_identification_and_tuned_runs_only(
     assert "identification" not in [r.role for r in later.history]
 
 
+# two whole sessions of the study's pipeline (module fixture): about 20 s on an idle 2-core
+# machine; tests/unit/test_pipeline.py covers the pipeline fast
+@pytest.mark.slow
 def test_current_only_model_is_trained_on_the_sessions_identification_run(
         sci_history: list[SessionOutcome]) -> None:
     first, later = sci_history
@@ -190,6 +199,9 @@ def test_current_only_model_is_trained_on_the_sessions_identification_run(
     assert held == [r.recording.name for r in later.runs if r.gain_set == "tuned"]
 
 
+# two whole sessions of the study's pipeline (module fixture): about 20 s on an idle 2-core
+# machine; tests/unit/test_pipeline.py covers the pipeline fast
+@pytest.mark.slow
 def test_a_session_is_reproducible_from_its_seed(sci_history: list[SessionOutcome]) -> None:
     again = simulate_session(VirtualKnee.from_preset("sci", 5), subject="P9", session_index=0,
                              seed=5, options=TINY_OPTIONS)
@@ -205,6 +217,9 @@ def test_a_later_session_without_past_data_is_refused() -> None:
         simulate_session(knee, subject="P9", session_index=1, seed=5, options=TINY_OPTIONS)
 
 
+# two whole sessions of the study's pipeline (module fixture): about 20 s on an idle 2-core
+# machine; tests/unit/test_pipeline.py covers the pipeline fast
+@pytest.mark.slow
 def test_outputs_are_written(sci_history: list[SessionOutcome], tmp_path: Path) -> None:
     paths = write_study({"P9": sci_history}, tmp_path, {"title": "test", "seed": 5})
     doc = json.loads(paths["json"].read_text())

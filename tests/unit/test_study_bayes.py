@@ -21,6 +21,8 @@ def bayes_history() -> list[SessionOutcome]:
     return simulate_subject(SubjectSpec("H9", "healthy", 3, 7), options=opts)
 
 
+# three whole sessions with the Bayesian tuner (module fixture); test_bayes.py covers propose fast
+@pytest.mark.slow
 def test_later_sessions_run_the_proposal_from_past_runs_within_their_trust_region(
         bayes_history: list[SessionOutcome]) -> None:
     outcomes = bayes_history
@@ -45,6 +47,8 @@ def test_later_sessions_run_the_proposal_from_past_runs_within_their_trust_regio
     assert proposed >= 2
 
 
+# three whole sessions with the Bayesian tuner (module fixture); test_bayes.py covers propose fast
+@pytest.mark.slow
 def test_study_outputs_carry_the_proposals_and_the_learning_curve(
         bayes_history: list[SessionOutcome], tmp_path: Path) -> None:
     paths = write_study({"H9": bayes_history}, tmp_path, {"title": "test", "tuner": "bayes"})

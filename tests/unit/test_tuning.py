@@ -66,6 +66,7 @@ def model() -> NarxMlp:
     return first_order_model()
 
 
+@pytest.mark.slow  # an IGA tuning on a model
 def test_candidates_say_whether_they_reach_the_reference(model: NarxMlp) -> None:
     reachable = tune_iga(model, "step", seed=1, **PW)
     # a bound just above rho_min leaves the 30 deg step out of the model's reach
@@ -215,6 +216,8 @@ def test_iga_beats_random_sampling_on_the_same_budget_cheap_objective() -> None:
     assert np.median(iga_best) < np.median(rnd_best)
 
 
+# IGA and random search on a model, same budget; the cheap-objective twin stays fast
+@pytest.mark.slow
 def test_iga_beats_random_sampling_on_a_model(model: NarxMlp) -> None:
     # later-session budget (130 runs), step reference: where the GA has room to work; with the
     # first-session budget (32 runs) the IGA and random sampling are about even on this model.
@@ -338,6 +341,7 @@ def test_cli_cmaes_and_errors(tmp_path: Path, model: NarxMlp,
     assert "pw0_us" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # three CLI tunings; test_cli_prints_ranked_gains stays fast
 def test_cli_box_and_pw_variation_weight(tmp_path: Path, model: NarxMlp,
                                          capsys: pytest.CaptureFixture[str]) -> None:
     from nmes.tuning import DEFAULT_BOX, SPEC_BOX
@@ -433,6 +437,8 @@ def test_candidates_report_the_cost_they_are_ranked_by(model: NarxMlp) -> None:
                for c in plain.candidates)
 
 
+# two tunings on a model; test_tuning_cost_adds_the_weighted_pw_variation stays fast
+@pytest.mark.slow
 def test_the_pw_variation_term_steers_the_tuner_to_smoother_pw(model: NarxMlp) -> None:
     kw = {"preset": "later-session", "duration_s": 20.0, "box": SPEC_BOX, **PW}
     smooth, plain = [], []

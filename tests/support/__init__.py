@@ -1,6 +1,7 @@
 """Helpers shared by the test tiers: test databases, migrations, free ports.
 
-Plain functions (no fixtures), imported by the tiers' conftest modules and tests.
+Plain functions (no fixtures), imported by the tiers' conftest modules and tests;
+:mod:`tests.support.processes` supervises their subprocesses.
 :func:`alembic_config` is the one ``nmes migrate`` uses, so the tests migrate as it does.
 """
 
@@ -16,7 +17,7 @@ from nmes_cli.serve_cmd import alembic_config as alembic_config  # re-exported f
 from nmes_cli.throwaway_db import create_pg_database as create_pg_database  # for the tiers
 from nmes_cli.throwaway_db import drop_pg_database as drop_pg_database
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 PG_ENV = "NMES_TEST_DATABASE_URL"
 """The PostgreSQL server of the tests (any database on it); tests marked ``postgres`` need it."""
 
