@@ -25,7 +25,7 @@ from backend.db import is_sqlite, make_engine
 from backend.models import Device
 from backend.services import accounts
 from backend.settings import POOL_RESERVE, Settings
-from tests.api.conftest import chunk_body
+from tests.api.world import chunk_body
 from tests.bridge.live_backend import LiveBackend
 from tests.support import PG_ENV, pg_database
 

@@ -15,7 +15,7 @@ from bridge.drivers import SimulatedDevice
 from nmes.hill import HillKnee
 from nmes.plant import CALIBRATION_CURRENT_MA, THETA_MAX_DEG, VirtualKnee
 from nmes.protocols import DEFAULT_REST_S, rho_search_plan_s
-from tests.bridge.conftest import Rig, controlled_plan
+from tests.bridge.rig import Rig, controlled_plan
 
 FAMILIES = {"knee": VirtualKnee.from_preset, "hill": HillKnee.from_preset}
 

@@ -14,7 +14,7 @@ from backend.services import evidence, jobs, modeling
 from nmes.bayes import in_trust_region, scale
 from nmes.tuning import SPEC_BOX
 from tests.integration import seeding
-from tests.integration.conftest import Stack
+from tests.integration.stack import Stack
 
 pytestmark = pytest.mark.slow
 
