@@ -91,7 +91,11 @@ class InProcessNotifier:
 
 
 class RedisNotifier:
-    """Wake-ups through Redis pub/sub: one subscriber thread per process."""
+    """Wake-ups through Redis pub/sub: one subscriber thread per process.
+
+    :attr:`subscribed` is set while Redis has confirmed the thread's subscription (a
+    notification published before that reaches no one; the polls' safety interval covers it).
+    """
 
     def __init__(self, url: str) -> None:
         import redis
@@ -102,6 +106,7 @@ class RedisNotifier:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._start_lock = threading.Lock()
+        self.subscribed = threading.Event()
 
     def notify(self, topic: str) -> None:
         import redis
@@ -124,12 +129,14 @@ class RedisNotifier:
         import redis
 
         while not self._stop.is_set():
-            pubsub = redis.Redis.from_url(self._url).pubsub(ignore_subscribe_messages=True)
+            pubsub = redis.Redis.from_url(self._url).pubsub()
             try:
                 pubsub.psubscribe(PREFIX + "*")
                 while not self._stop.is_set():
                     msg: Any = pubsub.get_message(timeout=1.0)
-                    if msg is not None and msg.get("type") == "pmessage":
+                    if msg is not None and msg.get("type") == "psubscribe":
+                        self.subscribed.set()
+                    elif msg is not None and msg.get("type") == "pmessage":
                         channel = msg["channel"]
                         name = channel.decode() if isinstance(channel, bytes) else str(channel)
                         self.waiters.wake(name[len(PREFIX):])
@@ -137,6 +144,7 @@ class RedisNotifier:
                 log.warning("redis notifications interrupted: %s", exc)
                 self._stop.wait(1.0)
             finally:
+                self.subscribed.clear()
                 with contextlib.suppress(redis.RedisError):
                     pubsub.close()
 

@@ -16,6 +16,7 @@ from sqlalchemy import event
 
 from backend.app import create_app
 from backend.models import User
+from backend.notify import RedisNotifier
 from backend.routers import device as device_router
 from backend.routers.device import MAX_POLLS_PER_DEVICE, SAFETY_CHECK_S
 from backend.settings import Settings
@@ -126,14 +127,17 @@ def test_a_stop_in_one_process_wakes_the_poll_in_another(world: World, migrated_
         browser = user_client(browser_app, db, db.get(User, world.ids["clinician"]))
         db.commit()
         with counting_run_reads(device_app) as reads:
-            th, out = poll_in_thread(dev, f"/api/v1/device/runs/{rid}/commands", 20.0)
+            th, out = poll_in_thread(dev, f"/api/v1/device/runs/{rid}/commands",
+                                     device_router.MAX_WAIT_S)
             wait_open_polls(device_app, world.ids["device"], 1)
-            time.sleep(0.3)  # the notifier's subscription is up
-            t_stop = time.monotonic()
+            notifier = device_app.state.notifier
+            assert isinstance(notifier, RedisNotifier)
+            assert notifier.subscribed.wait(10), "Redis never confirmed the subscription"
             assert browser.post(f"/api/v1/runs/{rid}/stop").status_code == 200
-            th.join(30)
+            # the poll waits up to MAX_WAIT_S (30 s): back within 15 only if Redis woke it
+            th.join(15)
+            assert not th.is_alive(), "the poll in the other process did not wake on the stop"
         assert out["r"].json()["stop"] is True and out["r"].json()["cause"] == "browser_stop"
-        assert out["t"] - t_stop < 15.0  # before the 20 s poll ran out: Redis woke it
         assert len(reads) <= 3, len(reads)  # the dependency's load, the first read, the wake
     finally:
         for a in (device_app, browser_app):
