@@ -6,18 +6,20 @@ it sends.
 
 from __future__ import annotations
 
+import datetime as dt
+from dataclasses import dataclass
 from typing import Annotated
 
-from fastapi import Depends
+from fastapi import Depends, Query
 from sqlalchemy.orm import Session
 
 from backend import audit
 from backend.auth import DevicePrincipal, Perm, Principal, UserPrincipal, authorize
 from backend.dbdeps import DbSession
-from backend.errors import ForbiddenError
+from backend.errors import ForbiddenError, InvalidError
 from backend.models import Job, ModelVersion, Patient, Run, TherapySession, TuningRecord
 from backend.schemas import PathId
-from backend.services import modeling, patients, runs, sessions
+from backend.services import audit_log, modeling, patients, runs, sessions
 
 
 def audit_access(db: Session, principal: Principal, action: str, resource: str,
@@ -105,3 +107,55 @@ DeviceRunDep = Annotated[Run, Depends(load_device_run)]
 ModelDep = Annotated[ModelVersion, Depends(load_model)]
 TuningDep = Annotated[TuningRecord, Depends(load_tuning)]
 JobDep = Annotated[Job, Depends(load_job)]
+
+
+@dataclass(frozen=True)
+class AuditRequest:
+    """What an admin asks of the audit log: a filter and a page (``audit_log.audit_page``)."""
+
+    filter: audit_log.AuditFilter
+    limit: int
+    before_id: int | None
+    after_id: int | None
+
+
+def _optional_date(name: str, value: str | None) -> dt.date | None:
+    if not value:
+        return None
+    try:
+        return dt.date.fromisoformat(value)
+    except ValueError:
+        raise InvalidError(f"query.{name}: {value!r} is not a day YYYY-MM-DD") from None
+
+
+def audit_request(
+    actor: Annotated[str | None, Query(max_length=audit_log.ACTOR_MAX_CHARS,
+                                       description="part of the actor's name, any case")] = None,
+    action: Annotated[str | None, Query(pattern=audit_log.ACTION_PATTERN)] = None,
+    resource: Annotated[str | None, Query(pattern=audit_log.RESOURCE_PATTERN)] = None,
+    patient_id: Annotated[str | None, Query(pattern=r"^[0-9]{0,10}$",
+                                            description="a patient id (digits)")] = None,
+    since: Annotated[str | None, Query(max_length=10,
+                                       description="first day (UTC), YYYY-MM-DD")] = None,
+    until: Annotated[str | None, Query(max_length=10,
+                                       description="last day (UTC), YYYY-MM-DD")] = None,
+    limit: Annotated[int, Query(ge=1, le=audit_log.PAGE_MAX)] = audit_log.PAGE_DEFAULT,
+    before_id: Annotated[int | None, Query(ge=1, le=2**62)] = None,
+    after_id: Annotated[int | None, Query(ge=0, le=2**62)] = None,
+) -> AuditRequest:
+    """The audit log's query parameters, checked: 422 naming the bad one, also for an empty
+    date range or both cursors. An empty field (a filter form sent as it is) means no filter."""
+    if before_id is not None and after_id is not None:
+        raise InvalidError("give before_id or after_id, not both")
+    patient = int(patient_id) if patient_id else None
+    if patient is not None and not 1 <= patient <= 2_147_483_647:
+        raise InvalidError(f"query.patient_id: {patient_id} is not a patient id (>= 1)")
+    return AuditRequest(
+        filter=audit_log.AuditFilter(actor=(actor or "").strip() or None, action=action or None,
+                                     resource=resource or None, patient_id=patient,
+                                     since=_optional_date("since", since),
+                                     until=_optional_date("until", until)),
+        limit=limit, before_id=before_id, after_id=after_id)
+
+
+AuditRequestDep = Annotated[AuditRequest, Depends(audit_request)]

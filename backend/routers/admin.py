@@ -7,8 +7,7 @@ Clinics, platform admins and the audit log are the platform admin's.
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Query, Request
-from sqlalchemy import select
+from fastapi import APIRouter, Request, Response
 
 from backend import audit
 from backend.auth import (
@@ -20,7 +19,7 @@ from backend.auth import (
     authorize_audited,
 )
 from backend.dbdeps import DbSession
-from backend.deps import audit_event
+from backend.deps import AuditRequestDep, audit_event
 from backend.models import AuditEntry, Clinic, Device, User
 from backend.schemas import (
     AuditEntryOut,
@@ -35,7 +34,7 @@ from backend.schemas import (
     UserOut,
     UserPatch,
 )
-from backend.services import accounts
+from backend.services import accounts, audit_log
 
 router = APIRouter(prefix="/api/v1", tags=["admin"])
 
@@ -153,14 +152,19 @@ def rotate_device_token(device_id: PathId, principal: AdminPrincipal, request: R
 
 
 @router.get("/audit", response_model=list[AuditEntryOut])
-def list_audit(principal: PlatformPrincipal, db: DbSession,
-               patient_id: int | None = Query(default=None, ge=1, le=2_147_483_647),
-               limit: int = Query(default=100, ge=1, le=1000)) -> list[AuditEntry]:
-    """The newest audit entries (optionally of one patient); platform admins."""
-    stmt = select(AuditEntry).order_by(AuditEntry.id.desc()).limit(limit)
-    if patient_id is not None:
-        stmt = stmt.where(AuditEntry.patient_id == patient_id)
-    return list(db.scalars(stmt))
+def list_audit(principal: PlatformPrincipal, db: DbSession, query: AuditRequestDep,
+               response: Response) -> list[AuditEntry]:
+    """Audit entries, newest first, filtered (actor, action, resource, patient, days) and paged
+    by id: ``before_id`` = older than that entry, ``after_id`` = newer. The cursors of the
+    older and the newer page are in the ``X-Audit-Older-Before-Id`` / ``X-Audit-Newer-After-Id``
+    headers (absent when there is no such page); platform admins."""
+    page = audit_log.audit_page(db, query.filter, limit=query.limit,
+                                before_id=query.before_id, after_id=query.after_id)
+    if page.older_before_id is not None:
+        response.headers["X-Audit-Older-Before-Id"] = str(page.older_before_id)
+    if page.newer_after_id is not None:
+        response.headers["X-Audit-Newer-After-Id"] = str(page.newer_after_id)
+    return page.entries
 
 
 @router.get("/audit/verify", response_model=AuditVerifyOut)

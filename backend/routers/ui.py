@@ -33,7 +33,7 @@ from backend.auth import (
     UserPrincipal,
 )
 from backend.dbdeps import DbSession
-from backend.deps import PatientDep, TherapySessionDep, audit_access
+from backend.deps import AuditRequestDep, PatientDep, TherapySessionDep, audit_access
 from backend.errors import DomainError, validation_detail, validation_errors
 from backend.security import safe_redirect_path
 from backend.services import history, pages, report
@@ -238,8 +238,8 @@ def admin_devices(request: Request, principal: AdminPrincipal, db: DbSession) ->
 
 @router.get("/admin/audit", response_class=HTMLResponse)
 def admin_audit(request: Request, principal: PlatformPrincipal, db: DbSession,
-                patient_id: Annotated[int | None, Query(ge=1, le=2_147_483_647)] = None,
-                limit: Annotated[int, Query(ge=1, le=1000)] = 200) -> Response:
-    """The newest audit entries and the chain check."""
+                query: AuditRequestDep) -> Response:
+    """Audit entries, filtered and paged, and the chain check."""
     return _page(request, "admin_audit.html", principal,
-                 **pages.admin_audit_page(db, patient_id=patient_id, limit=limit))
+                 **pages.admin_audit_page(db, query.filter, limit=query.limit,
+                                          before_id=query.before_id, after_id=query.after_id))

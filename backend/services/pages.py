@@ -11,13 +11,13 @@ import datetime as dt
 import itertools
 from collections.abc import Sequence
 from typing import Any
+from urllib.parse import urlencode
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from backend.models import (
     COMPLETE_FRACTION,
-    AuditEntry,
     Clinic,
     Device,
     Job,
@@ -27,7 +27,7 @@ from backend.models import (
     TuningRecord,
 )
 from backend.schemas import RunOut
-from backend.services import accounts, modeling, patients, sessions
+from backend.services import accounts, audit_log, modeling, patients, sessions
 from backend.services import recording_store as store
 from backend.services import runs as runs_service
 from backend.services.run_text import stop_causes_json, stop_text
@@ -274,10 +274,18 @@ def admin_devices_page(db: Session, *, clinic_id: int | None = None) -> dict[str
             "clinic_names": {c.id: c.name for c in clinics}, "tab": "devices"}
 
 
-def admin_audit_page(db: Session, *, patient_id: int | None, limit: int) -> dict[str, Any]:
-    """The newest audit entries (optionally of one patient) and the chain check."""
-    stmt = select(AuditEntry).order_by(AuditEntry.id.desc()).limit(limit)
-    if patient_id is not None:
-        stmt = stmt.where(AuditEntry.patient_id == patient_id)
-    return {"entries": list(db.scalars(stmt)), "patient_id": patient_id, "limit": limit,
-            "tab": "audit", "now": dt.datetime.now(dt.UTC)}
+def admin_audit_page(db: Session, query: audit_log.AuditFilter, *, limit: int,
+                     before_id: int | None = None, after_id: int | None = None,
+                     ) -> dict[str, Any]:
+    """A page of the audit log (filtered, newest first, keyset-paged) and the chain check."""
+    page = audit_log.audit_page(db, query, limit=limit, before_id=before_id, after_id=after_id)
+    params = {**query.params(), "limit": str(limit)}
+    older = (f"/admin/audit?{urlencode({**params, 'before_id': page.older_before_id})}"
+             if page.older_before_id is not None else None)
+    newer = (f"/admin/audit?{urlencode({**params, 'after_id': page.newer_after_id})}"
+             if page.newer_after_id is not None else None)
+    return {"entries": page.entries, "filter": query, "limit": limit,
+            "older_url": older, "newer_url": newer,
+            "newest_url": f"/admin/audit?{urlencode(params)}" if before_id or after_id else None,
+            "page_max": audit_log.PAGE_MAX, "actions": audit_log.ACTIONS, "tab": "audit",
+            "now": dt.datetime.now(dt.UTC)}
