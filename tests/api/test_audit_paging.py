@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 
 from backend.models import AuditEntry
 from backend.services.audit_log import ACTIONS
-from tests.api.conftest import World
+from tests.api.world import World
 from tests.support import REPO_ROOT
 
 
