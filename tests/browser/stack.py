@@ -109,12 +109,14 @@ class Stack:
                                "--log-level", "warning"])
         self.processes.wait_http("server", f"{self.url}/healthz", timeout_s=30)
 
-    def start_bridge(self, *, preset: str = "sci", seed: int = 3) -> None:
-        """The simulated bridge (``nmes bridge --simulated``) with the device's token."""
+    def start_bridge(self, *, preset: str = "sci", seed: int = 3,
+                     extra_args: tuple[str, ...] = ()) -> None:
+        """The simulated bridge (``nmes bridge --simulated``) with the device's token
+        (``extra_args``: more options of ``nmes bridge``, e.g. a narrower safe range)."""
         self._spawn("bridge", [sys.executable, "-m", "nmes_cli.main", "bridge", "--backend",
                                self.url, "--token", self.tokens["device"], "--simulated",
                                preset, "--seed", str(seed), "--journal",
-                               str(self.tmp / "bridge-journal.sqlite3")])
+                               str(self.tmp / "bridge-journal.sqlite3"), *extra_args])
         # the safety rules at their defaults (docs/bridge.md): late ticks on this machine,
         # shared by chromium, the server and the worker, must not stop a run
 
