@@ -118,16 +118,20 @@ def _content(row: dict[str, Any]) -> dict[str, Any]:
     return content
 
 
+_LOCK_HEAD = (update(AuditHead).where(AuditHead.id == 1).values(last_id=AuditHead.last_id)
+              .returning(AuditHead.last_id, AuditHead.last_hash)
+              .execution_options(synchronize_session=False))
+"""Lock the head row and read it, in one statement (a no-op UPDATE ... RETURNING)."""
+
+
 def _lock_head(db: Session) -> tuple[int, str]:
-    lock = update(AuditHead).where(AuditHead.id == 1).values(last_id=AuditHead.last_id)
-    if db.execute(lock).rowcount == 0:  # type: ignore[attr-defined]
+    head = db.execute(_LOCK_HEAD).first()
+    if head is None:
         # the migration creates the head; this covers a database emptied by hand (tests)
         dialect = db.get_bind().dialect.name
         ins = (pg_insert if dialect == "postgresql" else sqlite_insert)(AuditHead)
         db.execute(ins.values(id=1, last_id=0, last_hash=GENESIS_HASH).on_conflict_do_nothing())
-        db.execute(lock)
-    head = db.execute(select(AuditHead.last_id, AuditHead.last_hash)
-                      .where(AuditHead.id == 1)).one()
+        head = db.execute(_LOCK_HEAD).one()
     return int(head.last_id), str(head.last_hash)
 
 

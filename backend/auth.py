@@ -12,7 +12,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Annotated, Any
@@ -20,6 +20,7 @@ from typing import Annotated, Any
 from fastapi import Depends, Request
 from sqlalchemy import select
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from backend import audit
 from backend.audit import Actor
@@ -216,14 +217,16 @@ def authorize_audited(db: Session, request: Request, principal: Principal, perm:
         raise
 
 
-def require(perm: Perm) -> Callable[..., Principal]:
+def require(perm: Perm) -> Callable[..., Awaitable[Principal]]:
     """A dependency that checks ``perm`` at role level before the request body is read."""
 
-    def dependency(principal: CurrentPrincipal, request: Request, db: DbSession) -> Principal:
+    async def dependency(principal: CurrentPrincipal, request: Request,
+                         db: DbSession) -> Principal:
+        # on the event loop (no thread hop): only a refusal touches the database
         try:
             authorize(principal, perm)
         except ForbiddenError as exc:
-            audit_denial(db, request, principal.actor(), exc.detail)
+            await run_in_threadpool(audit_denial, db, request, principal.actor(), exc.detail)
             raise
         return principal
 

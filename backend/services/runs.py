@@ -12,7 +12,7 @@ import random
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from sqlalchemy import func, select, update
+from sqlalchemy import Row, func, select, union_all, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -338,7 +338,7 @@ def ingest_chunk(
     arrays = store.validate_columns(columns, pw_upper_us=run.pw_upper_us)
     chunk = store.pack(arrays)
     run = lock_run(db, run_id=run.id)
-    existing = db.get(RunChunk, (run.id, seq), populate_existing=True)
+    existing, before, after = _stored_around(db, run.id, seq)
     if existing is not None:  # a blind retry is acknowledged in any state, even after the end
         return _duplicate(run, seq, existing, chunk), chunk
     _check_takes_chunk(run, seq)
@@ -348,7 +348,7 @@ def ingest_chunk(
     if chunk.t1_s > run.duration_s + TIME_MARGIN_S:
         raise InvalidError(f"t_s reaches {chunk.t1_s:g} s, beyond the run's planned duration "
                            f"{run.duration_s:g} s")
-    _check_time_order(db, run.id, seq, chunk)
+    _check_time_order(seq, chunk, before, after)
     db.add(RunChunk(run_id=run.id, seq=seq, n_samples=chunk.n_samples, t0_s=chunk.t0_s,
                     t1_s=chunk.t1_s, data=chunk.data, digest=chunk.digest, created_at=utcnow()))
     run.n_chunks += 1
@@ -381,24 +381,35 @@ def _server_stopped(run: Run) -> bool:
     return run.status == "stopped" and run.server_stop_cause is not None
 
 
-def _duplicate(run: Run, seq: int, existing: RunChunk, chunk: store.PackedChunk) -> bool:
+def _duplicate(run: Run, seq: int, existing: Row[Any], chunk: store.PackedChunk) -> bool:
     if existing.digest != chunk.digest:
         raise ConflictError(f"chunk {seq} of run {run.id} is already stored with different content")
     return False
 
 
-def _check_time_order(db: Session, run_id: int, seq: int, chunk: store.PackedChunk) -> None:
+def _stored_around(db: Session, run_id: int, seq: int
+                   ) -> tuple[Row[Any] | None, Row[Any] | None, Row[Any] | None]:
+    """The stored chunk ``seq`` of a run and its nearest stored neighbours below and above
+    (``seq``, ``t0_s``, ``t1_s``, ``digest``; None where there is none), in one query."""
+    cols = (RunChunk.seq, RunChunk.t0_s, RunChunk.t1_s, RunChunk.digest)
+    of_run = RunChunk.run_id == run_id
+    same = select(*cols).where(of_run, RunChunk.seq == seq)
+    below = select(*cols).where(of_run, RunChunk.seq < seq).order_by(RunChunk.seq.desc()).limit(1)
+    above = select(*cols).where(of_run, RunChunk.seq > seq).order_by(RunChunk.seq).limit(1)
+    rows = db.execute(union_all(same, select(below.subquery()),
+                                select(above.subquery()))).all()
+    by_side = {(row.seq > seq) - (row.seq < seq): row for row in rows}
+    return by_side.get(0), by_side.get(-1), by_side.get(1)
+
+
+def _check_time_order(seq: int, chunk: store.PackedChunk, before: Row[Any] | None,
+                      after: Row[Any] | None) -> None:
     """The chunk lies after every stored chunk of a lower number and before every one of a
     higher number: the nearest stored ones on each side (gaps allowed), since the stored
     chunks are in time order already (each was checked so, under the run's lock)."""
-    before = db.execute(select(RunChunk.seq, RunChunk.t1_s).where(
-        RunChunk.run_id == run_id, RunChunk.seq < seq).order_by(RunChunk.seq.desc())
-        .limit(1)).first()
     if before is not None and not chunk.t0_s > before.t1_s:
         raise InvalidError(f"chunk {seq} starts at t_s={chunk.t0_s:g}, not after the end of "
                            f"chunk {before.seq} (t_s={before.t1_s:g})")
-    after = db.execute(select(RunChunk.seq, RunChunk.t0_s).where(
-        RunChunk.run_id == run_id, RunChunk.seq > seq).order_by(RunChunk.seq).limit(1)).first()
     if after is not None and not chunk.t1_s < after.t0_s:
         raise InvalidError(f"chunk {seq} ends at t_s={chunk.t1_s:g}, not before the start of "
                            f"chunk {after.seq} (t_s={after.t0_s:g})")

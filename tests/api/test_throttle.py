@@ -58,8 +58,12 @@ def settings(world: World) -> Iterator[Any]:
 
 def attempt(url: str, username: str, password: str, forwarded_for: str | None = None) -> int:
     headers = {"X-Forwarded-For": forwarded_for} if forwarded_for else {}
-    r = httpx.post(url + LOGIN, json={"username": username, "password": password},
-                   headers=headers, timeout=60)
+    for _ in range(30):  # a busy server sheds logins (503, nothing counted): retried
+        r = httpx.post(url + LOGIN, json={"username": username, "password": password},
+                       headers=headers, timeout=60)
+        if r.status_code != 503:
+            break
+        time.sleep(float(r.headers["retry-after"]))
     return r.status_code
 
 
