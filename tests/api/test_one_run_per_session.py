@@ -180,3 +180,17 @@ def test_the_page_counts_down_the_bridges_own_rest_between_rho_steps() -> None:
     from bridge.plan import DEFAULT_REST_S
 
     assert RHO_REST_S == DEFAULT_REST_S
+
+
+def test_the_automatic_search_is_planned_for_all_its_steps_and_rests(world: World) -> None:
+    from nmes.protocols import DEFAULT_REST_S, RHO_SEARCH_MAX_STEPS, rho_search_plan_s
+
+    clin, sid, rid = world.client("clinician"), world.ids["session"], world.ids["run"]
+    clin.post(f"/api/v1/runs/{rid}/stop").raise_for_status()  # the session is free
+    plan_s = rho_search_plan_s()
+    assert plan_s == RHO_SEARCH_MAX_STEPS * 4.0 + (RHO_SEARCH_MAX_STEPS - 1) * DEFAULT_REST_S + 1
+    too_long = clin.post(f"/api/v1/sessions/{sid}/runs",
+                         json={"kind": "rho_test", "mode": "auto", "duration_s": plan_s + 1})
+    assert too_long.status_code == 422 and "duration_s" in too_long.text
+    r = clin.post(f"/api/v1/sessions/{sid}/runs", json={"kind": "rho_test", "mode": "auto"})
+    assert r.status_code == 201 and r.json()["duration_s"] == plan_s, r.text
