@@ -7,9 +7,11 @@ loopback. Each device is a running run of its own (its own token) driven as the 
 (docs/device-api.md): one commands long poll open at all times, a heartbeat every 5 s naming the
 run, a chunk of 0.5 s at 200 Hz (100 samples, 4 columns) every 0.5 s of wall time (real-time
 pace; ``--fast``: the next chunk as soon as the last is answered), retries of 5xx / 429 /
-network errors, then its finish report. Devices start spread over one chunk period.
+network errors (after ``Retry-After`` when the answer has one, as the bridge), then its finish
+report. Devices start spread over one chunk period.
 
-Measured: PUT latency (p50, p99, max, of the answered uploads), the longest time any device
+Measured: PUT latency (p50, p99, max, of the answered attempts; ``delivery_p99_ms`` from a
+chunk's first attempt to its 2xx, retries included), the 503 answers, the longest time any device
 went without a 2xx answer (the bridge's default ``link_lost_s`` is 3 s), the devices above 3 s,
 and whether every recording is complete (``completed`` with all its samples). Targets for 100
 real-time devices: PUT p99 <= 250 ms, no device without a 2xx for 3 s, every recording
@@ -43,6 +45,12 @@ class DeviceStats:
     """What one simulated device saw."""
 
     put_ms: list[float] = field(default_factory=list)
+    delivery_ms: list[float] = field(default_factory=list)
+    """From a chunk's first attempt to its 2xx, retries (and their waits) included."""
+    shed: int = 0
+    """503 answers (load shedding) to any request."""
+    unfinished: bool = False
+    """The simulation was stopped at its bound (:func:`bound_s`) before every device ended."""
     errors: list[str] = field(default_factory=list)
     last_ok: float = 0.0
     max_gap_s: float = 0.0
@@ -115,7 +123,8 @@ async def _device(client: Any, token: str, run_id: int, bodies: list[bytes], sta
                         return
                 else:
                     stats.errors.append(f"commands {r.status_code}")
-                    await asyncio.sleep(0.2)
+                    stats.shed += r.status_code == 503
+                    await asyncio.sleep(_retry_delay_s(r, 0.2))
             except Exception as exc:  # a network error: re-issue, as a bridge does
                 stats.errors.append(f"commands {type(exc).__name__}")
                 await asyncio.sleep(0.2)
@@ -158,6 +167,7 @@ async def _device(client: Any, token: str, run_id: int, bodies: list[bytes], sta
 
 async def _upload(client: Any, path: str, body: bytes, headers: dict[str, str],
                   stats: DeviceStats) -> None:
+    first = time.perf_counter()
     for _ in range(50):
         t0 = time.perf_counter()
         try:
@@ -167,13 +177,24 @@ async def _upload(client: Any, path: str, body: bytes, headers: dict[str, str],
             await asyncio.sleep(0.1)
             continue
         if r.status_code in (200, 201):
-            stats.put_ms.append((time.perf_counter() - t0) * 1e3)
+            now = time.perf_counter()
+            stats.put_ms.append((now - t0) * 1e3)
+            stats.delivery_ms.append((now - first) * 1e3)
             stats.ok()
             return
         stats.errors.append(f"put {r.status_code}")
+        stats.shed += r.status_code == 503
         if r.status_code < 500 and r.status_code != 429:
             return
-        await asyncio.sleep(0.1)
+        await asyncio.sleep(_retry_delay_s(r, 0.1))
+
+
+def _retry_delay_s(r: Any, default_s: float) -> float:
+    """The answer's ``Retry-After`` (s) if it has one, else ``default_s`` (as the bridge)."""
+    try:
+        return max(default_s, float(r.headers.get("retry-after", default_s)))
+    except ValueError:
+        return default_s
 
 
 async def simulate(base_url: str, devices: list[tuple[str, int]], run_s: float,
@@ -188,10 +209,23 @@ async def simulate(base_url: str, devices: list[tuple[str, int]], run_s: float,
     stats = [DeviceStats() for _ in devices]
     async with httpx.AsyncClient(base_url=base_url, limits=limits, timeout=60) as client:
         t0 = time.monotonic() + 1.0
-        await asyncio.gather(*[
-            _device(client, token, rid, bodies, t0 + rng.uniform(0, CHUNK_S), fast, s)
-            for (token, rid), s in zip(devices, stats, strict=True)])
-    return stats, time.monotonic() - t0
+        tasks = [asyncio.create_task(
+            _device(client, token, rid, bodies, t0 + rng.uniform(0, CHUNK_S), fast, s))
+            for (token, rid), s in zip(devices, stats, strict=True)]
+        _, late = await asyncio.wait(tasks, timeout=bound_s(run_s))
+        for task in late:  # an overloaded server: stop and report what was seen
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+    end = time.monotonic()
+    for st in stats:  # the silence at the end counts too
+        st.max_gap_s = max(st.max_gap_s, end - st.last_ok) if late else st.max_gap_s
+        st.unfinished = bool(late)
+    return stats, end - t0
+
+
+def bound_s(run_s: float) -> float:
+    """How long the devices are driven at most (s): four times the run, plus 30 s."""
+    return 4 * run_s + 30.0
 
 
 def _complete(url: str, devices: list[tuple[str, int]], n_samples: int) -> int:
@@ -228,23 +262,33 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         port = free_port()
         proc = start_server(url, port, args.workers, redis_url=redis_url)
         try:
+            load_before = os.getloadavg()
             stats, wall_s = asyncio.run(simulate(f"http://127.0.0.1:{port}", devices, run_s,
                                                  args.fast))
+            load_after = os.getloadavg()
         finally:
             stop_server(proc)
         n_chunks = int(run_s / CHUNK_S)
         complete = _complete(url, devices, n_chunks * int(CHUNK_S * RATE_HZ))
     finally:
         drop_pg_database(pg, "nmes_bench_devices")
-    return summarise(stats, wall_s, complete=complete, fast=args.fast, workers=args.workers,
-                     run_s=run_s, n_chunks=n_chunks)
+    out = summarise(stats, wall_s, complete=complete, fast=args.fast, workers=args.workers,
+                    run_s=run_s, n_chunks=n_chunks)
+    out["load_average_1_5_15_before"] = [round(x, 1) for x in load_before]
+    out["load_average_1_5_15_after"] = [round(x, 1) for x in load_after]
+    return out
+
+
+def _p99(values: list[float]) -> float:
+    """The 99th percentile of sorted ``values`` (nan if none)."""
+    return values[min(len(values) - 1, int(0.99 * len(values)))] if values else float("nan")
 
 
 def summarise(stats: list[DeviceStats], wall_s: float, *, complete: int, fast: bool,
               workers: int, run_s: float, n_chunks: int) -> dict[str, Any]:
     """The figures of one simulation."""
     lat = sorted(ms for s in stats for ms in s.put_ms)
-    p99 = lat[min(len(lat) - 1, int(0.99 * len(lat)))] if lat else float("nan")
+    p99 = _p99(lat)
     gaps = [s.max_gap_s for s in stats]
     errors = [e for s in stats for e in s.errors]
     out: dict[str, Any] = {
@@ -256,6 +300,11 @@ def summarise(stats: list[DeviceStats], wall_s: float, *, complete: int, fast: b
         "max_gap_without_2xx_s": round(max(gaps), 2),
         "devices_over_3s_without_2xx": sum(g > LINK_LOST_S for g in gaps),
         "recordings_complete": f"{complete}/{len(stats)}",
+        "devices_unfinished_at_bound": sum(
+            1 for s in stats if s.unfinished and len(s.put_ms) < n_chunks),
+        "puts_expected": n_chunks * len(stats),
+        "delivery_p99_ms": round(_p99(sorted(ms for s in stats for ms in s.delivery_ms)), 1),
+        "answers_503": sum(s.shed for s in stats),
         "errors": len(errors), "error_kinds": sorted(set(errors))[:8],
         "samples_per_s": round(len(lat) * CHUNK_S * RATE_HZ / wall_s),
         "wall_s": round(wall_s, 1),
