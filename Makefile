@@ -11,6 +11,11 @@ PIP := $(BIN)/pip install -q $(if $(TORCH_WHEELS),--find-links $(TORCH_WHEELS))
 
 .PHONY: install install-dev demo test test-fast test-postgres lint clean
 
+# Python's bytecode caches (__pycache__, ignored by git) on, even where the environment turns
+# them off: without them every process (each pytest worker, each server a test starts, nmes
+# demo's API, worker and bridge) compiles torch, numpy, FastAPI and the project again.
+unexport PYTHONDONTWRITEBYTECODE
+
 # the runtime (what `make demo` needs); the dev tools come on top for `make test`
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)

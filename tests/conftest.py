@@ -26,9 +26,9 @@ _BEFORE = pytest.StashKey[set[str]]()
 
 
 def checkout_files() -> set[str]:
-    """Files under the checkout's ``var/`` and untracked files git does not ignore (paths
-    relative to the checkout)."""
-    found = {str(p.relative_to(REPO_ROOT)) for p in CHECKOUT_DATA_DIR.rglob("*") if p.is_file()}
+    """Files and folders under the checkout's ``var/`` and untracked files git does not ignore
+    (paths relative to the checkout)."""
+    found = {str(p.relative_to(REPO_ROOT)) for p in CHECKOUT_DATA_DIR.rglob("*")}
     try:
         listed = subprocess.run(["git", "ls-files", "--others", "--exclude-standard", "-z"],
                                 cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
@@ -46,7 +46,8 @@ def pytest_sessionstart(session: pytest.Session) -> None:
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
-    """Fail the run if the tests created files in the checkout (under ``var/``, or untracked)."""
+    """Fail the run if the tests created files or folders under the checkout's ``var/`` or untracked
+    files."""
     before = session.config.stash.get(_BEFORE, None)
     if before is None:
         return
@@ -55,7 +56,7 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
         return
     shown = "\n  ".join(created[:20]) + ("\n  ..." if len(created) > 20 else "")
     session.config.get_terminal_writer().line(
-        f"\nthe test run created {len(created)} file(s) in the checkout (tests must write "
+        f"\nthe test run created {len(created)} path(s) in the checkout (tests must write "
         f"under tmp_path; or another process wrote there meanwhile):\n  {shown}", red=True)
     if session.exitstatus == pytest.ExitCode.OK:
         session.exitstatus = pytest.ExitCode.TESTS_FAILED

@@ -13,6 +13,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
 from tests.support import REPO_ROOT
 
 SCRIPT = textwrap.dedent('''
@@ -57,6 +59,7 @@ SCRIPT = textwrap.dedent('''
 ''')
 
 
+@pytest.mark.slow  # a fresh interpreter importing the API
 def test_queueing_a_job_loads_neither_torch_nor_the_worker_app(tmp_path: Path) -> None:
     out = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path)], cwd=REPO_ROOT,
                          capture_output=True, text=True, timeout=240, check=False)

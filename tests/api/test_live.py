@@ -6,6 +6,7 @@ import json
 import os
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -82,9 +83,10 @@ def _redis_available() -> bool:
 
 @pytest.mark.skipif(not _redis_available(), reason="Redis not reachable")
 def test_live_stream_through_redis_between_two_app_processes(
-        world: World, migrated_url: str, db: Any) -> None:
+        world: World, migrated_url: str, db: Any, tmp_path: Path) -> None:
     """The bridge talks to one app, the browser to another: Redis carries the samples."""
-    settings = Settings(DATABASE_URL=migrated_url, REDIS_URL=REDIS_URL, SECRET_KEY="t")
+    settings = Settings(DATABASE_URL=migrated_url, REDIS_URL=REDIS_URL, SECRET_KEY="t",
+                        NMES_DATA_DIR=str(tmp_path))
     publisher: FastAPI = create_app(settings)
     subscriber: FastAPI = create_app(settings)
     try:

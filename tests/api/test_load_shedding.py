@@ -131,6 +131,8 @@ def test_a_pool_too_small_for_the_request_slots_is_refused() -> None:
     assert Settings(NMES_MAX_REQUESTS=4).db_pool_size == 4 + POOL_RESERVE
 
 
+# a uvicorn server per stack; the admission's order and shedding are tested in process above
+@pytest.mark.slow
 @pytest.mark.parametrize("stack", STACKS)
 def test_saturated_server_answers_503_with_retry_after_and_stores_every_chunk_once(
         stack: str, tmp_path: Path) -> None:
@@ -177,6 +179,7 @@ def test_saturated_server_answers_503_with_retry_after_and_stores_every_chunk_on
         assert t.size == n * 100 and np.all(np.diff(t) > 0)
 
 
+@pytest.mark.slow  # a uvicorn server per stack
 @pytest.mark.parametrize("stack", STACKS)
 def test_waiting_long_polls_hold_no_request_slot_and_no_connection(stack: str,
                                                                    tmp_path: Path) -> None:

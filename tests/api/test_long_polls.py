@@ -7,6 +7,7 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -115,10 +116,12 @@ def test_polls_per_device_are_limited(world: World, no_safety_check: None) -> No
 
 @pytest.mark.skipif(not _redis_available(), reason="Redis not reachable")
 def test_a_stop_in_one_process_wakes_the_poll_in_another(world: World, migrated_url: str,
-                                                         db: Any, no_safety_check: None) -> None:
+                                                         db: Any, no_safety_check: None,
+                                                         tmp_path: Path) -> None:
     """The bridge's poll is held by one app process, the browser's stop reaches another:
     the notification goes through Redis."""
-    settings = Settings(DATABASE_URL=migrated_url, REDIS_URL=REDIS_URL, SECRET_KEY="t")
+    settings = Settings(DATABASE_URL=migrated_url, REDIS_URL=REDIS_URL, SECRET_KEY="t",
+                        NMES_DATA_DIR=str(tmp_path))
     device_app: FastAPI = create_app(settings)
     browser_app: FastAPI = create_app(settings)
     try:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 from fastapi.testclient import TestClient
 
@@ -43,12 +44,12 @@ def test_metrics_count_samples_runs_and_missed_deadlines(world: World) -> None:
     assert value(after, 'nmes_runs{state="completed"}') == 1
 
 
-def test_metrics_are_not_anonymous(world: World, migrated_url: str) -> None:
+def test_metrics_are_not_anonymous(world: World, migrated_url: str, tmp_path: Path) -> None:
     assert world.client("anon").get("/metrics").status_code == 401
     assert world.client("device").get("/metrics").status_code == 403
     assert world.client("clinician").get("/metrics").status_code == 403
     app = create_app(Settings(DATABASE_URL=migrated_url, SECRET_KEY="t" * 40,
-                              NMES_METRICS_TOKEN="scrape-token-1"))
+                              NMES_METRICS_TOKEN="scrape-token-1", NMES_DATA_DIR=str(tmp_path)))
     try:
         scraper = TestClient(app)
         ok = scraper.get("/metrics", headers={"Authorization": "Bearer scrape-token-1"})

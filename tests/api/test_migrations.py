@@ -42,6 +42,8 @@ def tables(url: str) -> set[str]:
     return names
 
 
+# every migration down and up again; the API tests' database is built by alembic upgrade head
+@pytest.mark.slow
 def test_upgrade_matches_models_and_round_trips(empty_url: str) -> None:
     cfg = alembic_config(empty_url)
     command.upgrade(cfg, "head")
@@ -59,6 +61,7 @@ def test_postgres_is_really_used() -> None:
     assert not is_sqlite(url)
 
 
+@pytest.mark.slow  # migrates a database step by step
 def test_0006_rekeys_an_intact_unkeyed_audit_chain(empty_url: str, tmp_path: Path) -> None:
     import datetime as dt
     import hashlib

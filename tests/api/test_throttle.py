@@ -73,6 +73,8 @@ def audit_count(db: Session, action: str) -> int:
                          .where(AuditEntry.action == action)) or 0)
 
 
+# a uvicorn server and many Argon2 checks; tests/api/test_auth.py throttles logins in process
+@pytest.mark.slow
 def test_parallel_wrong_passwords_reach_at_most_five_password_checks(
         live_url: str, db: Session, monkeypatch: pytest.MonkeyPatch) -> None:
     hasher = accounts.password_hasher()
@@ -91,6 +93,8 @@ def test_parallel_wrong_passwords_reach_at_most_five_password_checks(
     assert audit_count(db, "login_failed") == 5 and audit_count(db, "login_throttled") == 25
 
 
+# a uvicorn server and many Argon2 checks; tests/api/test_auth.py throttles logins in process
+@pytest.mark.slow
 def test_forwarded_for_counts_only_from_a_trusted_proxy(live_url: str, db: Session,
                                                         settings: Any) -> None:
     # not configured: the header is ignored, the address is the socket's
@@ -109,6 +113,8 @@ def test_forwarded_for_counts_only_from_a_trusted_proxy(live_url: str, db: Sessi
     assert rows[-2].action == "login_throttled" and rows[-2].detail["username"] == "clin_a"
 
 
+# a uvicorn server and many Argon2 checks; tests/api/test_auth.py throttles logins in process
+@pytest.mark.slow
 def test_many_addresses_meet_the_per_user_ceiling(live_url: str, settings: Any) -> None:
     settings(trusted_proxies=Settings(NMES_TRUSTED_PROXIES="127.0.0.1").trusted_proxies,
              login_max_failures_per_user=8)
@@ -121,6 +127,8 @@ def test_many_addresses_meet_the_per_user_ceiling(live_url: str, settings: Any) 
     assert attempt(live_url, "admin", PASSWORD, "203.0.113.5") == 200  # for that user only
 
 
+# a uvicorn server and many Argon2 checks; tests/api/test_auth.py throttles logins in process
+@pytest.mark.slow
 def test_password_spraying_is_limited_per_address(live_url: str, settings: Any) -> None:
     settings(login_max_failures_per_address=6)
     codes = [attempt(live_url, f"user{i}", "Winter2026!") for i in range(8)]
@@ -128,6 +136,8 @@ def test_password_spraying_is_limited_per_address(live_url: str, settings: Any) 
     assert attempt(live_url, "clin_a", PASSWORD) == 429  # this address is done for the window
 
 
+# a uvicorn server and many Argon2 checks; tests/api/test_auth.py throttles logins in process
+@pytest.mark.slow
 def test_a_right_password_clears_the_pair_and_old_windows_are_purged(
         live_url: str, db: Session) -> None:
     for _ in range(4):

@@ -44,6 +44,7 @@ class LiveBackend:
         self.processes = Processes(tmp_path)
         command.upgrade(alembic_config(self.db_url), "head")
         self.app = create_app(Settings(DATABASE_URL=self.db_url, SECRET_KEY="bridge-tests",
+                                       NMES_DATA_DIR=str(tmp_path),
                                        REDIS_URL=None, CELERY_BROKER_URL=None))
         self._seed()
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import pytest
 
 from bridge.client import BackendClient, retry_after_s
 from bridge.journal import Journal
@@ -29,6 +30,7 @@ def test_retry_after_header_values() -> None:
                                        "-1", "inf")] == [1.0, 2.5, None, None, None, None]
 
 
+@pytest.mark.slow  # a uvicorn server; the Retry-After values are tested in process above
 def test_uploader_waits_out_a_busy_server_and_loses_no_sample(tmp_path: Path) -> None:
     backend = LiveBackend(tmp_path, extra_env={"NMES_MAX_REQUESTS": "1",
                                                "NMES_REQUEST_QUEUE_S": "0"})

@@ -28,8 +28,11 @@ def auto_plan(condition: str) -> dict[str, object]:
                            duration_s=rho_search_plan_s())
 
 
-@pytest.mark.parametrize("family", sorted(FAMILIES))
-@pytest.mark.parametrize("condition", ["healthy", "sci"])
+# SCI on the knee family in the fast tier, every other family and condition with the slow
+# tests (tests/unit/test_rho_search.py runs the search itself on all of them, fast)
+@pytest.mark.parametrize(("family", "condition"), [("knee", "sci")] + [
+    pytest.param(family, condition, marks=pytest.mark.slow) for family in sorted(FAMILIES)
+    for condition in ("healthy", "sci") if (family, condition) != ("knee", "sci")])
 @pytest.mark.parametrize("seed", [3])
 def test_the_automatic_search_finds_rho_max_within_its_plan(
         tmp_path: Path, family: str, condition: str, seed: int) -> None:

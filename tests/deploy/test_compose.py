@@ -107,7 +107,9 @@ def test_the_services_are_the_production_stack(compose: dict[str, Any]) -> None:
     assert "bridge" in compose["services"]["bridge"].get("profiles", [])
 
 
-@pytest.mark.parametrize("name", APP_SERVICES)
+# the API's container in the fast tier, the others with the slow tests
+@pytest.mark.parametrize("name", [pytest.param(name, marks=[] if name == "api" else
+                                               pytest.mark.slow) for name in APP_SERVICES])
 def test_every_variable_set_in_an_app_container_is_read_by_the_app(
         compose: dict[str, Any], name: str) -> None:
     env = compose["services"][name].get("environment") or {}

@@ -14,8 +14,12 @@ from tests.support import REPO_ROOT, free_port
 from tests.support.processes import Processes, base_env, nmes
 
 
-@pytest.mark.parametrize("command", [["serve", "--no-migrate"], ["migrate"],
-                                     ["worker", "--pool", "solo"]])
+# one process per command: `nmes serve` in the fast tier, the others with the slow ones (the
+# refusal itself is Settings', tested in process in tests/api/test_settings_health.py)
+@pytest.mark.parametrize("command", [
+    ["serve", "--no-migrate"],
+    pytest.param(["migrate"], marks=pytest.mark.slow),
+    pytest.param(["worker", "--pool", "solo"], marks=pytest.mark.slow)])
 def test_production_refuses_to_start_with_the_default_secret(command: list[str],
                                                              tmp_path: Path) -> None:
     env = base_env(NMES_ENV="production", DATABASE_URL=f"sqlite:///{tmp_path / 'x.sqlite3'}",
@@ -28,7 +32,8 @@ def test_production_refuses_to_start_with_the_default_secret(command: list[str],
     assert not (tmp_path / "x.sqlite3").exists()  # nothing was created or migrated
 
 
-@pytest.mark.parametrize("command", [["serve", "--no-migrate"], ["migrate"]])
+@pytest.mark.parametrize("command", [
+    ["serve", "--no-migrate"], pytest.param(["migrate"], marks=pytest.mark.slow)])
 def test_production_refuses_a_short_secret(command: list[str], tmp_path: Path) -> None:
     env = base_env(NMES_ENV="production", DATABASE_URL=f"sqlite:///{tmp_path / 'x.sqlite3'}",
                    NMES_DATA_DIR=str(tmp_path), SECRET_KEY="x")

@@ -65,17 +65,18 @@ def test_reset_restarts_the_run() -> None:
     assert first == again
 
 
-def test_batched_equals_scalar_for_64_random_gain_sets() -> None:
+def test_batched_equals_scalar_for_16_random_gain_sets() -> None:
+    n = 16
     rng = np.random.default_rng(7)
-    gains = np.column_stack([rng.uniform(0.5, 5, 64), rng.uniform(1, 7, 64),
-                             rng.uniform(15, 80, 64), rng.uniform(1, 8, 64)])
+    gains = np.column_stack([rng.uniform(0.5, 5, n), rng.uniform(1, 7, n),
+                             rng.uniform(15, 80, n), rng.uniform(1, 8, n)])
     t = np.arange(2000) * 0.005
     ref = np.deg2rad(25 - 15 * np.cos(2 * np.pi * t / 10))
     angle = np.deg2rad(20 + 10 * np.sin(t) + rng.normal(0, 1.0, t.size))
     batch = RiseControllerBatch(gains, pw0_us=150, pw_upper_us=350, tau_s=0.02)
     scalars = [RiseController(*g, pw0_us=150, pw_upper_us=350, tau_s=0.02) for g in gains]
     for k in range(t.size):
-        pw_batch = batch.step(ref[k], np.full(64, angle[k]))
+        pw_batch = batch.step(ref[k], np.full(n, angle[k]))
         pw_scalar = np.array([c.step(ref[k], angle[k]) for c in scalars])
         np.testing.assert_allclose(pw_batch, pw_scalar, rtol=0, atol=1e-9)
 

@@ -9,6 +9,7 @@ import pytest
 from nmes_cli.main import main
 
 
+@pytest.mark.slow  # a whole simulated session with training and tuning
 def test_demo_runs_a_whole_session_and_writes_the_report(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

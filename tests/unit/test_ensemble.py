@@ -40,6 +40,7 @@ def test_members_differ_and_one_seed_gives_one_ensemble(runs: list) -> None:
     assert a.members[0].recording_ids == ["run1", "run2"]
 
 
+@pytest.mark.slow  # trains an ensemble and a single model
 def test_members_fit_the_data_like_a_single_model(runs: list) -> None:
     cfg = dataclasses.replace(SMALL_FREE, max_epochs=15)
     test = [synthetic_run(3, 8.0)]
@@ -51,6 +52,7 @@ def test_members_fit_the_data_like_a_single_model(runs: list) -> None:
     assert report.free_run["members_mean_rmse_deg"] <= report.free_run["members_max_rmse_deg"]
 
 
+@pytest.mark.slow  # trains an ensemble
 def test_round_trip_and_single_model_files(runs: list) -> None:
     ens = train_ensemble(runs, SMALL_FREE, seed=1, members=2)
     back = ModelEnsemble.from_bytes(ens.to_bytes())

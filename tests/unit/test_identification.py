@@ -256,6 +256,7 @@ def test_rest_anchors_teach_the_leg_at_rest_without_stimulation() -> None:
 
 # --- serialisation --------------------------------------------------------------------------
 
+@pytest.mark.slow  # trains a default-size model; the time-input round trip below stays fast
 def test_round_trip_gives_identical_predictions() -> None:
     runs = [synthetic_run(5, 6.0)]
     model = train(runs, SMALL_FREE, seed=7, holdout=[synthetic_run(6, 4.0)])

@@ -41,6 +41,7 @@ def _add_import(root: Path, module: str, line: str) -> None:
     path.write_text(path.read_text() + f"\n\ndef _violation() -> None:\n    {line}\n")
 
 
+@pytest.mark.slow  # lint-imports on the checkout: what make lint (and make test) runs first
 def test_the_layers_hold_on_the_checkout() -> None:
     out = lint(REPO_ROOT)
     assert out.returncode == 0, out.stdout[-3000:]

@@ -34,8 +34,10 @@ def fresh_angle_deg(family: str, condition: str, seed: int, pw_us: float) -> flo
     return angle_reached_deg(execute(StepTest(pw_us), knee))
 
 
-@pytest.mark.parametrize("family", sorted(FAMILIES))
-@pytest.mark.parametrize("condition", ["healthy", "sci"])
+# SCI on the knee family in the fast tier, every other family and condition with the slow tests
+@pytest.mark.parametrize(("family", "condition"), [("knee", "sci")] + [
+    pytest.param(family, condition, marks=pytest.mark.slow) for family in sorted(FAMILIES)
+    for condition in ("healthy", "sci") if (family, condition) != ("knee", "sci")])
 def test_the_search_reaches_rho_max_within_its_plan(family: str, condition: str) -> None:
     theta_max = THETA_MAX_DEG[condition]
     for seed in SEEDS:

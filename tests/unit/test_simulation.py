@@ -120,7 +120,7 @@ def test_batched_rows_equal_single_row_runs(model: NarxMlp, fast: bool) -> None:
         np.testing.assert_array_equal(single.pw_us[0], batch.pw_us[row])
 
 
-@pytest.mark.parametrize("reference", ["sine", "step"])
+@pytest.mark.parametrize("reference", ["sine", pytest.param("step", marks=pytest.mark.slow)])
 def test_fast_path_costs_within_tolerance_of_reference(model: NarxMlp, reference: str) -> None:
     assert fast_precision(model) == "float32"
     ref = simulate_closed_loop(model, EMPIRICAL_GAINS, reference, pw0_us=PW0_US,

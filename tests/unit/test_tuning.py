@@ -327,6 +327,7 @@ def test_cli_prints_ranked_gains(tmp_path: Path, model: NarxMlp,
     assert out["candidates"][0]["gains"] == api.to_dict()["candidates"][0]["gains"]
 
 
+@pytest.mark.slow  # CMA-ES through the CLI; test_cmaes_uses_the_same_box_and_budget is fast
 def test_cli_cmaes_and_errors(tmp_path: Path, model: NarxMlp,
                               capsys: pytest.CaptureFixture[str]) -> None:
     path = _model_file(tmp_path, model)
