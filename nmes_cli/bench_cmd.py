@@ -37,6 +37,11 @@ TARGET_HELP: dict[str, str] = {
 }
 TARGET_OPTIONS: dict[str, list[tuple[str, dict[str, Any]]]] = {
     # options of one target only (the common ones are on every target)
+    "bayes": [
+        ("--platform", {"action": "store_true",
+                        "help": "also time the worker's proposal step on a seeded database "
+                                "(a patient with 10 stored sessions; seeding takes minutes)"}),
+    ],
     "api": [
         ("--devices", {"type": int, "default": 0, "metavar": "N",
                        "help": "simulate N devices at once, each a run with its commands long "

@@ -109,7 +109,7 @@ class SessionProposal:
     safe run of the reference: no proposal, the model's best stands). ``default`` is
     :data:`PROPOSAL` or :data:`MODEL_BEST` (:func:`default_choice`), ``default_reason`` why.
     ``response_angle_deg`` / ``response_pw_us`` are the proposal simulated on the first
-    model (float64 path, controller rate) at ``response_t_s``.
+    model (the fast path, controller rate) at ``response_t_s``.
     """
 
     reference: str
@@ -203,9 +203,11 @@ def session_proposal(
         return SessionProposal(reference, "no_safe_run", session_index, None, None, default,
                                why, elapsed_s=time.perf_counter() - started, **counts)
     first = as_models(model)[0]
+    # the fast path (float32 kernel): the float64 reference path takes about 1 s of CPU for
+    # one 60 s run, for a response that is only drawn
     sim = simulate_closed_loop(first, np.array(proposal.gains.as_tuple()), reference,
                                condition, pw0_us=pw0_us, pw_upper_us=pw_upper_us,
-                               duration_s=duration_s)
+                               duration_s=duration_s, fast=True)
     default, why = default_choice(proposal)
     return SessionProposal(
         reference, "proposed", session_index, proposal,

@@ -285,6 +285,14 @@ def test_two_sessions_and_admin_history(stack: Stack, browser: Any, shots_root: 
     do_setup_and_motor_point(page, shots, stored_spot=True)
     do_rho_tests(page, shots)
     assert page.url.endswith("/tuning")  # later sessions skip the identification run
+    # the prepared gains come with the Bayesian optimiser's view of session 1's runs
+    page.wait_for_selector("#choose-form")
+    for ref in ("sine", "step"):
+        assert page.locator(f"#bayes-table-{ref}, #bayes-none-{ref}").count() == 1, ref
+    if page.locator("#bayes-table-sine").count():
+        assert page.locator("#bayes-table-sine .bayes-model_best").count() == 1
+        assert page.inner_text("#bayes-table-sine .bayes-proposal .expected-rmse").strip()
+        shots(page, "tuning_bayes")
     do_tuning(page, shots, expect_prepared=True)
     do_controlled(page, shots)
     # an admin reviews the history
@@ -292,6 +300,9 @@ def test_two_sessions_and_admin_history(stack: Stack, browser: Any, shots_root: 
     login(admin, stack, "admin")
     admin.goto(f"{stack.url}/patients/{patient_id}/history")
     admin.wait_for_selector("#bar-sine .main-svg")
+    for ref in ("sine", "step"):  # the gains tried and the learning curve
+        admin.wait_for_selector(f"#tried-{ref} .main-svg")
+        admin.wait_for_selector(f"#learning-{ref} .main-svg")
     rows = admin.locator("#table-sine tbody tr")
     assert rows.count() == 2
     for table in ("#table-sine", "#table-step"):

@@ -411,3 +411,23 @@ def test_history_page_plots_the_gains_tried_and_the_learning_curve(world: World,
     assert curve["best_so_far"][i] == 3.1
     assert curve["expected"][i] == 3.4 and [curve["expected_lo"][i],
                                             curve["expected_hi"][i]] == [2.1, 5.6]
+
+
+def test_without_a_safe_run_the_page_says_there_is_no_proposal(world: World,
+                                                               db: Session) -> None:
+    from nmes.bayes.platform import SessionProposal, default_choice
+
+    s = _tuning_session(world, db)
+    default, why = default_choice(None)
+    none = SessionProposal("sine", "no_safe_run", 1, None, None, default, why, 2, 0, 0, 0, 0.1)
+    gains = {"alpha1": 2.0, "alpha2": 3.0, "ks": 25.0, "beta": 4.0}
+    cands, settings = modeling.with_proposal([{"gains": gains, "cost": 2.1, "rmse_deg": 2.0,
+                                               "tracks": True}],
+                                             {}, none)
+    assert len(cands) == 1 and settings["bayes"]["proposal_index"] is None
+    tr = modeling.create_tuning_result(db, session=s, reference="sine", candidates=cands,
+                                       settings=settings)
+    db.commit()
+    page = world.client("clinician").get(f"/sessions/{s.id}/tuning")
+    assert 'id="bayes-none-sine"' in page.text and 'id="bayes-table-sine"' not in page.text
+    assert "(2 sine runs)" in page.text and _checked(page.text, tr.id) == ["0"]
