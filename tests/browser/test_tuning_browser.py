@@ -37,9 +37,10 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     st.stop()
 
 
-def tuning_session(stack: Stack) -> int:
+def session_at_tuning(stack: Stack, code: str) -> int:
+    """A new healthy patient's first session, brought to rho through the API (id)."""
     c = api_client(stack, "clin_a")
-    pid = c.post("/api/v1/patients", json={"code": "TUN1", "condition": "healthy"}).json()["id"]
+    pid = c.post("/api/v1/patients", json={"code": code, "condition": "healthy"}).json()["id"]
     sid = int(c.post(f"/api/v1/patients/{pid}/sessions", json={}).json()["id"])
     c.post(f"/api/v1/sessions/{sid}/setup", json={
         "current_ma": 80, "resting_angle_deg": 0, "device_id": stack.ids["device"]}
@@ -47,6 +48,11 @@ def tuning_session(stack: Stack) -> int:
     c.post(f"/api/v1/sessions/{sid}/motor-point", json={"description": "spot"}).raise_for_status()
     c.post(f"/api/v1/sessions/{sid}/rho", json={"rho_min_us": 120, "rho_max_us": 190}
            ).raise_for_status()
+    return sid
+
+
+def tuning_session(stack: Stack) -> int:
+    sid = session_at_tuning(stack, "TUN1")
     t = [round(0.1 * k, 1) for k in range(300)]
     ref = [25.0 - 15.0 * math.cos(2 * math.pi * x / 10.0) for x in t]  # 10-40 deg sine
     gains = {"alpha1": 2.0, "alpha2": 3.0, "ks": 25.0, "beta": 4.0}
