@@ -144,11 +144,12 @@ class Stack:
 
 
 def running_stack(tmp_path_factory: pytest.TempPathFactory, name: str, *,
-                  bridge: str | None = None, worker: bool = False) -> Iterator[Stack]:
+                  bridge: str | None = None, bridge_args: tuple[str, ...] = (),
+                  worker: bool = False) -> Iterator[Stack]:
     """The body of a test module's ``stack`` fixture: a migrated, seeded :class:`Stack` with
-    its server, the simulated bridge of preset ``bridge`` (seed 3; none if ``None``) and
-    ``nmes worker`` if ``worker`` (and this build has it); stopped at the end. Skips without
-    Debian's chromium."""
+    its server, the simulated bridge of preset ``bridge`` (seed 3, more options
+    ``bridge_args``; none if ``None``) and ``nmes worker`` if ``worker`` (and this build has
+    it); stopped at the end. Skips without Debian's chromium."""
     if not Path(CHROMIUM).exists():
         pytest.skip(f"needs Debian's chromium at {CHROMIUM}")
     st = Stack(tmp_path_factory.mktemp(name))
@@ -156,7 +157,7 @@ def running_stack(tmp_path_factory: pytest.TempPathFactory, name: str, *,
         st.migrate_and_seed()
         st.start_server()
         if bridge is not None:
-            st.start_bridge(preset=bridge, seed=3)
+            st.start_bridge(preset=bridge, seed=3, extra_args=bridge_args)
         if worker and has_worker_command():
             st.start_worker()
         yield st

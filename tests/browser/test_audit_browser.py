@@ -5,11 +5,10 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 
-from tests.browser.stack import Stack, api_client, launch_browser, login, new_page
+from tests.browser.stack import Stack, api_client, launch_browser, login, new_page, running_stack
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 playwright_api = pytest.importorskip("playwright.sync_api")
@@ -18,13 +17,7 @@ playwright_api = pytest.importorskip("playwright.sync_api")
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     """The server only (no bridge, no worker)."""
-    if not Path("/usr/bin/chromium").exists():
-        pytest.skip("needs Debian's chromium at /usr/bin/chromium")
-    st = Stack(tmp_path_factory.mktemp("audit-stack"))
-    st.migrate_and_seed()
-    st.start_server()
-    yield st
-    st.stop()
+    yield from running_stack(tmp_path_factory, "audit-stack")
 
 
 def test_the_audit_log_pages_and_filters(stack: Stack) -> None:

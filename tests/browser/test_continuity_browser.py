@@ -6,11 +6,10 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 
-from tests.browser.stack import Stack, api_client, launch_browser, login, new_page
+from tests.browser.stack import Stack, api_client, launch_browser, login, new_page, running_stack
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 playwright_api = pytest.importorskip("playwright.sync_api")
@@ -19,13 +18,7 @@ playwright_api = pytest.importorskip("playwright.sync_api")
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     """The server only: no run is started."""
-    if not Path("/usr/bin/chromium").exists():
-        pytest.skip("needs Debian's chromium at /usr/bin/chromium")
-    st = Stack(tmp_path_factory.mktemp("continuity-stack"))
-    st.migrate_and_seed()
-    st.start_server()
-    yield st
-    st.stop()
+    yield from running_stack(tmp_path_factory, "continuity-stack")
 
 
 def test_the_second_session_starts_where_the_first_ended(stack: Stack) -> None:

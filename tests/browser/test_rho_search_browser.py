@@ -10,7 +10,6 @@ from __future__ import annotations
 import re
 import time
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 
@@ -21,6 +20,7 @@ from tests.browser.stack import (
     launch_browser,
     login,
     new_page,
+    running_stack,
     wait_run_end,
 )
 
@@ -31,14 +31,7 @@ playwright_api = pytest.importorskip("playwright.sync_api")
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     """Server + simulated SCI bridge (no worker: no job is needed)."""
-    if not Path("/usr/bin/chromium").exists():
-        pytest.skip("needs Debian's chromium at /usr/bin/chromium")
-    st = Stack(tmp_path_factory.mktemp("rho-stack"))
-    st.migrate_and_seed()
-    st.start_server()
-    st.start_bridge(preset="sci", seed=3)
-    yield st
-    st.stop()
+    yield from running_stack(tmp_path_factory, "rho-stack", bridge="sci")
 
 
 def rho_session(stack: Stack) -> int:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 
@@ -21,6 +20,7 @@ from tests.browser.stack import (
     launch_browser,
     login,
     new_page,
+    running_stack,
 )
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
@@ -32,14 +32,8 @@ NEXT = "lower the PW upper bound before repeating"
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     """Server + simulated SCI bridge with a narrow safe range (no worker)."""
-    if not Path("/usr/bin/chromium").exists():
-        pytest.skip("needs Debian's chromium at /usr/bin/chromium")
-    st = Stack(tmp_path_factory.mktemp("safety-stack"))
-    st.migrate_and_seed()
-    st.start_server()
-    st.start_bridge(preset="sci", seed=3, extra_args=("--safe-range-deg", "-30", "20"))
-    yield st
-    st.stop()
+    yield from running_stack(tmp_path_factory, "safety-stack", bridge="sci",
+                             bridge_args=("--safe-range-deg", "-30", "20"))
 
 
 def test_a_safety_stop_is_explained_everywhere(stack: Stack) -> None:

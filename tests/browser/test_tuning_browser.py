@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 from sqlalchemy.orm import sessionmaker
@@ -19,7 +18,7 @@ from sqlalchemy.orm import sessionmaker
 from backend.db import make_engine
 from backend.models import TherapySession
 from backend.services import modeling
-from tests.browser.stack import Stack, api_client, launch_browser, login, new_page
+from tests.browser.stack import Stack, api_client, launch_browser, login, new_page, running_stack
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 playwright_api = pytest.importorskip("playwright.sync_api")
@@ -28,13 +27,7 @@ playwright_api = pytest.importorskip("playwright.sync_api")
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     """The server only."""
-    if not Path("/usr/bin/chromium").exists():
-        pytest.skip("needs Debian's chromium at /usr/bin/chromium")
-    st = Stack(tmp_path_factory.mktemp("tuning-stack"))
-    st.migrate_and_seed()
-    st.start_server()
-    yield st
-    st.stop()
+    yield from running_stack(tmp_path_factory, "tuning-stack")
 
 
 def session_at_tuning(stack: Stack, code: str) -> int:
