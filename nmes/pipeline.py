@@ -14,9 +14,10 @@ platform's workers (they load the recordings from the database and call it with 
    early stopping only (no gradient step sees it) and the report of the first member is
    computed on it, so every model has a report the moment it is trained.
 3. :func:`rank_gains` runs the tuner (:func:`nmes.tuning.tune_iga`) on the ensemble for one
-   reference, in SPEC 5's box, ranking gain sets by the members' mean cost + k std
-   (:func:`nmes.tuning.robust_cost`), and returns the ranked candidates with their
-   uncertainty (docs/tuning.md).
+   reference, inside a **trust region** of SPEC 5's box (:func:`tuning_box`: around the
+   protocol's conservative gains and the best gain set already run safely on the patient),
+   ranking gain sets by the members' mean cost + k std (:func:`nmes.tuning.robust_cost`), and
+   returns the ranked candidates with their uncertainty (docs/tuning.md).
 
 :func:`prepare_session` chains the three for the references of a session, with ONE seeding
 rule (:func:`pipeline_seeds`): a single integer seed gives independent streams for training
@@ -26,11 +27,12 @@ give the same model and the same gains, in the study and in the clinic.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from nmes.bayes import RunObservation
 from nmes.identification import IdentificationConfig, TrainedModel, chronological_split
 from nmes.identification.config import resolve_config
 from nmes.identification.dataset import resample
@@ -41,7 +43,8 @@ from nmes.identification.ensemble import (
     train_ensemble,
 )
 from nmes.recordings import Recording
-from nmes.tuning import SPEC_BOX, UNCERTAINTY_K, GainBox, IgaSettings, TuningResult, tune_iga
+from nmes.trust import tuning_box
+from nmes.tuning import UNCERTAINTY_K, GainBox, IgaSettings, TuningResult, tune_iga
 
 REFERENCES = ("sine", "step")
 """The references a session tunes, in the order of the paper."""
@@ -170,21 +173,22 @@ def train_session_model(history: Sequence[HistoryRun], *,
 
 def rank_gains(model: ModelEnsemble | TrainedModel, *, reference: str, condition: str,
                rho_min_us: float, pw_upper_us: float, preset: str | IgaSettings, seed: int,
-               duration_s: float | None = None, box: GainBox = SPEC_BOX,
+               duration_s: float | None = None, box: GainBox | None = None,
                uncertainty_k: float = UNCERTAINTY_K,
                progress: Callable[[int, float], None] | None = None) -> TuningResult:
     """The tuner's ranked gain candidates of one reference on ``model`` (an ensemble).
 
     ``rho_min_us`` is PW0 of the controlled run, ``pw_upper_us`` the session's upper bound;
     ``preset`` :data:`FIRST_SESSION`, :data:`LATER_SESSION` or explicit IGA settings;
-    ``duration_s`` the run length (default the condition's); ``box`` the gain box (SPEC 5's);
+    ``duration_s`` the run length (default the condition's); ``box`` the gain box (default
+    :func:`tuning_box` without evidence: the first session's trust region);
     ``uncertainty_k`` the k of the members' mean + k std. Candidates are ranked on the
     float64 reference path, best first, each with its simulated response and uncertainty.
     """
     return tune_iga(model.narx, reference, condition, pw0_us=float(rho_min_us),
                     pw_upper_us=float(pw_upper_us), preset=preset, seed=int(seed),
-                    duration_s=duration_s, box=box, uncertainty_k=uncertainty_k,
-                    progress=progress)
+                    duration_s=duration_s, box=box if box is not None else tuning_box(),
+                    uncertainty_k=uncertainty_k, progress=progress)
 
 
 @dataclass(frozen=True)
@@ -202,8 +206,12 @@ class SessionRequest:
     config : identification configuration.
     references : the references to tune.
     duration_s : controlled-run length (default the condition's).
-    members : models of the ensemble; box : the tuner's gain box; uncertainty_k : k of the
-        robust cost (:func:`nmes.tuning.robust_cost`).
+    members : models of the ensemble; uncertainty_k : k of the robust cost
+        (:func:`nmes.tuning.robust_cost`).
+    box : the tuner's gain box for every reference; None (the method): each reference's
+        :func:`tuning_box` of ``evidence``.
+    evidence : per reference, the patient's past controlled runs as
+        :class:`nmes.bayes.RunObservation` (tuned and empirical); they move the trust region.
     """
 
     history: Sequence[HistoryRun]
@@ -216,8 +224,9 @@ class SessionRequest:
     references: Sequence[str] = REFERENCES
     duration_s: float | None = None
     members: int = ENSEMBLE_MEMBERS
-    box: GainBox = SPEC_BOX
+    box: GainBox | None = None
     uncertainty_k: float = UNCERTAINTY_K
+    evidence: Mapping[str, Sequence[RunObservation]] | None = None
 
     def __post_init__(self) -> None:
         unknown = [r for r in self.references if r not in REFERENCES]
@@ -265,6 +274,8 @@ def prepare_session(request: SessionRequest, *,
                 model, reference=ref, condition=request.condition,
                 rho_min_us=request.rho_min_us, pw_upper_us=request.pw_upper_us,
                 preset=request.preset, seed=seeds.tune[ref], duration_s=request.duration_s,
-                box=request.box, uncertainty_k=request.uncertainty_k,
+                box=request.box if request.box is not None else tuning_box(
+                    (request.evidence or {}).get(ref, ())),
+                uncertainty_k=request.uncertainty_k,
                 progress=tuning_progress(ref) if tuning_progress is not None else None)
     return PreparedSession(model, training_runs(request.history), tuning, seeds)

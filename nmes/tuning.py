@@ -122,6 +122,49 @@ sets almost at random on the knee, and the top of SPEC's box is where the IGA fo
 errors to exploit: gains that oscillate on the knee (about 1 Hz) that the model says track well.
 Within this box a random gain set already tracks better than the empirical sets."""
 
+TRUST_RADIUS = 0.3
+"""Half-width (L-infinity, in widths of :data:`SPEC_BOX`) of the trust region around a gain
+set already run safely on the patient (:func:`trust_region`). docs/tuning.md: how it was
+chosen."""
+
+
+def trust_region(centres: Sequence[Sequence[float]], *, radius: float = TRUST_RADIUS,
+                 within: GainBox = SPEC_BOX) -> GainBox:
+    """The tuner's box: every gain set within ``radius`` of a centre, inside ``within``.
+
+    The smallest box (the IGA needs one box) that holds the L-infinity ball of ``radius``
+    widths of ``within`` around each centre, clipped to ``within``. The centres are gain sets
+    that already ran safely on this patient (:func:`nmes.pipeline.trust_centres`): the tuner
+    may move away from what the patient tolerated by about ``radius`` per session, not jump
+    to a corner of SPEC 5's box that only the model vouches for.
+
+    Parameters
+    ----------
+    centres : (n, 4) gain sets (alpha1, alpha2, ks, beta), n >= 1.
+    radius : half-width in box widths, in (0, 1].
+    within : the box the region never leaves (SPEC 5's).
+
+    Raises
+    ------
+    ValueError
+        If there is no centre, a centre is not 4 finite positive gains, or the radius is
+        outside (0, 1].
+    """
+    c = np.asarray(centres, dtype=np.float64)
+    if c.ndim != 2 or c.shape[0] < 1 or c.shape[1] != 4:
+        raise ValueError("a trust region needs at least one centre of 4 gains")
+    if not (np.all(np.isfinite(c)) and np.all(c > 0)):
+        raise ValueError(f"trust-region centres must be finite positive gains, got {c.tolist()}")
+    if not (math.isfinite(radius) and 0 < radius <= 1):
+        raise ValueError(f"radius must lie in (0, 1], got {radius}")
+    lo = np.clip(c.min(axis=0) - radius * within.width, within.lo, within.hi)
+    hi = np.clip(c.max(axis=0) + radius * within.width, within.lo, within.hi)
+    # a centre outside ``within`` (an imported gain set) must not give an empty box
+    hi = np.maximum(hi, lo + 1e-6 * within.width)
+    return GainBox(lower=tuple(float(x) for x in lo),  # type: ignore[arg-type]
+                   upper=tuple(float(x) for x in hi))  # type: ignore[arg-type]
+
+
 NON_TRACKING_CENTRE_WEIGHT_DEG = 10.0
 """Among gain sets that never track on the model, each unit of :func:`centre_distance` costs
 this much (deg): the tuner then prefers the box's centre."""

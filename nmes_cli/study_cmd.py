@@ -36,8 +36,10 @@ def register(sub: Any) -> None:
                    help="who picks the tuned gains of sessions 2 and later: the IGA on the "
                         "model (the paper's) or the safe Bayesian optimiser learning from the "
                         "subject's runs (docs/bayes.md)")
-    p.add_argument("--box", choices=("spec", "default"), default="spec",
-                   help="the tuner's gain box: SPEC 5's (the default) or the narrow prior box")
+    p.add_argument("--box", choices=("trust", "spec", "default"), default="trust",
+                   help="the tuner's gain box: the trust region in SPEC 5's box that the "
+                        "subject's safe runs move (the default, the clinic's), SPEC 5's whole "
+                        "box, or the narrow prior box")
     p.add_argument("--members", type=int, default=None,
                    help="models of the pipeline's ensemble (default: ENSEMBLE_MEMBERS)")
     p.add_argument("--uncertainty-k", type=float, default=None,
@@ -100,7 +102,8 @@ def run(args: argparse.Namespace) -> int:
                              plant_oracle=args.oracle, ranking_sets=args.ranking_sets,
                              tuner=args.tuner, ensemble_members=members,
                              uncertainty_k=k_std,
-                             box=SPEC_BOX if args.box == "spec" else DEFAULT_BOX,
+                             box={"trust": None, "spec": SPEC_BOX,
+                                  "default": DEFAULT_BOX}[args.box],
                              closed_loop_segments=not args.no_closed_loop_segments)
     print(f"In-silico study, seed {args.seed}, plant {plant}: {len(subjects)} subjects, "
           f"{sum(s.sessions for s in subjects)} sessions")
@@ -127,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
             "command": command + (" --no-compare" if args.no_compare else "")
             + (" --oracle" if args.oracle else "")
             + (f" --ranking-sets {args.ranking_sets}" if args.ranking_sets != 30 else "")
-            + (f" --box {args.box}" if args.box != "spec" else "")
+            + (f" --box {args.box}" if args.box != "trust" else "")
             + (f" --members {members}" if args.members is not None else "")
             + (f" --uncertainty-k {k_std:g}" if args.uncertainty_k is not None else "")
             + (" --no-closed-loop-segments" if args.no_closed_loop_segments else ""),

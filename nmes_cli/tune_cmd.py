@@ -1,8 +1,10 @@
 """``nmes tune MODEL``: ranked RISE gains for one reference, tuned on a trained model or ensemble.
 
 With the IGA (the default) it selects exactly as the session pipeline does
-(:func:`nmes.pipeline.rank_gains`: SPEC 5's box, the ensemble's robust cost); ``--box``,
-``--uncertainty-k`` and ``--pw-variation-weight`` change that for comparisons.
+(:func:`nmes.pipeline.rank_gains`: the trust region of :mod:`nmes.trust` inside SPEC 5's box,
+the ensemble's robust cost; ``--safe-gains`` gives the patient's best safe run as the clinic's
+job does); ``--box``, ``--uncertainty-k`` and ``--pw-variation-weight`` change that for
+comparisons.
 """
 
 from __future__ import annotations
@@ -12,8 +14,9 @@ import json
 import sys
 from typing import Any
 
-BOXES = ("default", "spec")
-"""Names of the gain boxes ``--box`` offers (nmes.tuning.DEFAULT_BOX and SPEC_BOX)."""
+BOXES = ("default", "spec", "trust")
+"""Names of the gain boxes ``--box`` offers (nmes.tuning.DEFAULT_BOX, SPEC_BOX and the
+pipeline's trust region, nmes.trust)."""
 
 
 def register(sub: Any) -> None:
@@ -33,9 +36,15 @@ def register(sub: Any) -> None:
     p.add_argument("--optimizer", default="iga", choices=["iga", "cmaes", "random"])
     p.add_argument("--budget", type=int, default=None,
                    help="closed-loop simulations for cmaes/random (default: the IGA's)")
-    p.add_argument("--box", default="spec", choices=sorted(BOXES),
-                   help="bounds of the gains: spec (SPEC 5's box, the pipeline's) or default "
-                        "(the narrow prior box alpha1 <= 4, alpha2 <= 5, ks <= 40)")
+    p.add_argument("--box", default="trust", choices=sorted(BOXES),
+                   help="bounds of the gains: trust (the pipeline's trust region around the "
+                        "protocol's conservative gains and --safe-gains), spec (SPEC 5's whole "
+                        "box) or default (the narrow prior box alpha1 <= 4, alpha2 <= 5, "
+                        "ks <= 40)")
+    p.add_argument("--safe-gains", nargs=4, type=float, action="append", default=[],
+                   metavar=("A1", "A2", "KS", "BETA"),
+                   help="with --box trust: a gain set that already ran safely on the patient "
+                        "(the clinic passes the best one of this reference); repeatable")
     p.add_argument("--uncertainty-k", type=float, default=None, metavar="K",
                    help="k of the ensemble's robust cost mean + k std (default: the "
                         "pipeline's)")
@@ -51,7 +60,8 @@ def run(args: argparse.Namespace) -> int:
     """Tune and print the result as one JSON object on stdout."""
     from nmes.identification.ensemble import load_models
     from nmes.pipeline import rank_gains
-    from nmes.tuning import DEFAULT_BOX, OPTIMIZERS, SPEC_BOX
+    from nmes.trust import TRUST_ANCHORS
+    from nmes.tuning import DEFAULT_BOX, OPTIMIZERS, SPEC_BOX, trust_region
 
     try:
         with open(args.model, "rb") as fh:
@@ -59,8 +69,17 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         print(f"nmes tune: cannot read the model {args.model!r}: {exc}", file=sys.stderr)
         return 2
+    if args.safe_gains and args.box != "trust":
+        print("nmes tune: --safe-gains applies to --box trust", file=sys.stderr)
+        return 2
+    try:
+        trust = trust_region([*TRUST_ANCHORS, *map(tuple, args.safe_gains)])
+    except ValueError as exc:
+        print(f"nmes tune: --safe-gains: {exc}", file=sys.stderr)
+        return 2
     kwargs: dict[str, Any] = {"preset": args.preset, "seed": args.seed,
-                              "box": {"default": DEFAULT_BOX, "spec": SPEC_BOX}[args.box]}
+                              "box": {"default": DEFAULT_BOX, "spec": SPEC_BOX,
+                                      "trust": trust}[args.box]}
     if args.uncertainty_k is not None:
         if not args.uncertainty_k >= 0:
             print("nmes tune: --uncertainty-k must be >= 0", file=sys.stderr)

@@ -28,10 +28,11 @@ from backend.errors import InvalidError
 from backend.models import ModelVersion, TuningRecord
 from backend.services import evidence, jobs, modeling
 from nmes import pipeline
-from nmes.bayes.platform import SessionProposal, session_proposal
+from nmes.bayes.platform import SessionProposal, StoredRun, session_proposal
 from nmes.identification import IdentificationConfig
 from nmes.identification.ensemble import ENSEMBLE_MEMBERS, ModelEnsemble, supports_ensemble
 from nmes.identification.training import WARM_START_EPOCHS
+from nmes.trust import stored_runs_box
 from nmes.tuning import IgaSettings, TuningResult, preset_settings
 
 T = TypeVar("T")
@@ -161,10 +162,12 @@ def _tune_step(runner: JobRunner, spec: JobSpec, reference: str, model_version_i
                  generations=settings.restarts * (settings.generations + settings.cga_generations))
     ensemble = ModelEnsemble.from_bytes(weights)
     seed = pipeline.pipeline_seeds(int(p["seed"])).tune[reference]
+    own = _evidence(runner, spec, loaded)[0] if spec.params.get("bayes") else []
     result = pipeline.rank_gains(
         ensemble, reference=reference, condition=p["condition"],
         rho_min_us=float(p["pw0_us"]), pw_upper_us=float(p["pw_upper_us"]), preset=settings,
-        seed=seed, progress=runner.tuning_progress(reference))
+        seed=seed, box=stored_runs_box(own, reference),
+        progress=runner.tuning_progress(reference))
     candidates, stored_settings = modeling.tuning_json(result)
     proposal = _propose_step(runner, spec, reference, ensemble, result, seed, loaded)
     if proposal is not None:
@@ -191,17 +194,26 @@ def _propose_step(runner: JobRunner, spec: JobSpec, reference: str, ensemble: Mo
         return None
     runner.phase("proposing", reference=reference, own_runs=len(b["own_run_ids"]),
                  population_runs=len(b["population_run_ids"]))
-    if "runs" not in loaded:
-        loaded["runs"] = runner.read(lambda db: evidence.load_evidence(
-            db, patient_id=spec.patient_id, own_ids=b["own_run_ids"],
-            population_ids=b["population_run_ids"]))
-    own, population = loaded["runs"]
+    own, population = _evidence(runner, spec, loaded)
     return session_proposal(
         ensemble.narx, reference=reference, condition=p["condition"],
         pw0_us=float(p["pw0_us"]), pw_upper_us=float(p["pw_upper_us"]),
         session_index=int(b["session_index"]), own=own, population=population,
         model_candidates=[c.gains.as_tuple() for c in result.candidates], box=result.box,
         seed=seed)
+
+
+def _evidence(runner: JobRunner, spec: JobSpec, loaded: dict[str, Any]
+              ) -> tuple[list[StoredRun], list[StoredRun]]:
+    """The evidence runs the job names (``params["bayes"]``): (the patient's, the clinic's
+    population's), loaded once per job. The patient's runs also move the tuner's trust region
+    (:func:`nmes.trust.stored_runs_box`)."""
+    b = spec.params["bayes"]
+    if "runs" not in loaded:
+        loaded["runs"] = runner.read(lambda db: evidence.load_evidence(
+            db, patient_id=spec.patient_id, own_ids=b["own_run_ids"],
+            population_ids=b["population_run_ids"]))
+    return loaded["runs"]
 
 
 def _model_of_job(db: Session, job_id: int | None) -> int | None:

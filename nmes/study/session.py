@@ -75,7 +75,6 @@ from nmes.study.cohort import (
 )
 from nmes.study.prediction import RankingCheck, ranking_check
 from nmes.tuning import (
-    SPEC_BOX,
     UNCERTAINTY_K,
     GainBox,
     TuningResult,
@@ -141,7 +140,9 @@ class SessionOptions:
         training data (20 s more stimulation).
     ensemble_members : models the pipeline trains side by side; the tuner ranks gain sets by
         the members' mean cost + ``uncertainty_k`` x their std (:mod:`nmes.pipeline`).
-    box : the gain box of the tuner and of the plant oracle: SPEC 5's by default.
+    box : the gain box of the tuner and of the plant oracle for every session; None (the
+        method): each reference's trust region in SPEC 5's box
+        (:func:`nmes.pipeline.tuning_box`), moved by the subject's past runs.
     """
 
     identification_config: Any = "default"
@@ -152,7 +153,7 @@ class SessionOptions:
     plant_oracle: bool = False
     closed_loop_segments: bool = True
     ensemble_members: int = ENSEMBLE_MEMBERS
-    box: GainBox = SPEC_BOX
+    box: GainBox | None = None
     uncertainty_k: float = UNCERTAINTY_K
     ranking_sets: int = 0
     tuner: str = "iga"
@@ -337,6 +338,8 @@ class _Context:
     pw_upper_us: float
     options: SessionOptions
     recordings: list[SessionRecording] = field(default_factory=list)
+    boxes: dict[str, GainBox] = field(default_factory=dict)
+    """The tuner's box of each reference in this session (set once the pipeline has run)."""
 
     def record(self, recording: Recording, role: str) -> Recording:
         self.recordings.append(SessionRecording(recording, role))
@@ -363,20 +366,21 @@ class _Context:
             simulated_angle_deg = simulate_gains(
                 model.narx, gains.as_tuple(), reference, self.condition,
                 pw0_us=self.rho.rho_min_us, pw_upper_us=self.pw_upper_us,
-                duration_s=self.options.run_s, box=self.options.box).angle_deg[0]
+                duration_s=self.options.run_s, box=self.boxes.get(reference)).angle_deg[0]
         return RunOutcome(reference, gain_set, gains, order, rec,
                           run_metrics(reference, rec.t_s, rec.ref_deg, rec.angle_deg),
                           simulated_angle_deg)
 
 
-def _prepare(history: Sequence[HistoryRun], ctx: _Context, preset: str,
-             seed: int) -> PreparedSession:
+def _prepare(history: Sequence[HistoryRun], ctx: _Context, preset: str, seed: int,
+             evidence: Mapping[str, Sequence[RunObservation]] | None) -> PreparedSession:
     """The session pipeline on ``history`` (the clinic's), candidates slimmed for storage."""
     opts = ctx.options
     prepared = prepare_session(SessionRequest(
         history, ctx.condition, ctx.rho.rho_min_us, ctx.pw_upper_us, preset, seed,
         config=opts.identification_config, duration_s=opts.run_s,
-        members=opts.ensemble_members, box=opts.box, uncertainty_k=opts.uncertainty_k))
+        members=opts.ensemble_members, box=opts.box, uncertainty_k=opts.uncertainty_k,
+        evidence=evidence))
     prepared.tuning = {ref: _slim(r) for ref, r in prepared.tuning.items()}
     return prepared
 
@@ -387,7 +391,7 @@ def _tuner_cost(ctx: _Context, model: ModelEnsemble, reference: str
     def cost(gains: FloatArray) -> FloatArray:
         return simulate_gains(model.narx, gains, reference, ctx.condition,
                               pw0_us=ctx.rho.rho_min_us, pw_upper_us=ctx.pw_upper_us,
-                              duration_s=ctx.options.run_s, box=ctx.options.box,
+                              duration_s=ctx.options.run_s, box=ctx.boxes[reference],
                               uncertainty_k=ctx.options.uncertainty_k).cost
     return cost
 
@@ -408,7 +412,7 @@ def _plant_oracle(ctx: _Context, model: ModelEnsemble, reference: str, order: in
                                         transient_s).cost[0])
         return np.array(out)
 
-    genes, _costs = run_iga(cost, ctx.options.box, preset_settings("first-session"),
+    genes, _costs = run_iga(cost, ctx.boxes[reference], preset_settings("first-session"),
                             np.random.default_rng(seed))
     return ctx.controlled(model, reference, "plant_oracle", RiseGains(*map(float, genes[0])),
                           order, knee=copy.deepcopy(ctx.knee))
@@ -452,7 +456,9 @@ def simulate_session(
     days_since_previous : stored in the outcome.
     options : see :class:`SessionOptions`.
     past_observations : per reference, the subject's earlier controlled runs as evidence
-        (concatenate :meth:`SessionOutcome.observations`); used with ``tuner="bayes"``.
+        (concatenate :meth:`SessionOutcome.observations`): they move the tuner's trust
+        region (:func:`nmes.pipeline.tuning_box`) and, with ``tuner="bayes"``, are the
+        optimiser's data.
 
     Raises
     ------
@@ -497,8 +503,9 @@ def simulate_session(
 
     preset = FIRST_SESSION if first else LATER_SESSION
     history = list(past_runs) + [HistoryRun(r, ROLE_IDENTIFICATION) for r in identification]
-    prepared = _prepare(history, ctx, preset, seeds["pipeline"])
+    prepared = _prepare(history, ctx, preset, seeds["pipeline"], past_observations)
     ensemble, tuning = prepared.model, prepared.tuning
+    ctx.boxes.update({ref: r.box for ref, r in tuning.items()})
     model = ensemble.first
     train_recs = [r.recording for r in prepared.training]
     tuned = {ref: tuning[ref].best.gains for ref in REFERENCES}
@@ -511,7 +518,7 @@ def simulate_session(
     if not first and ident is not None:
         # the same pipeline on this session's identification run alone
         current = _prepare([HistoryRun(ident, ROLE_IDENTIFICATION)], ctx, preset,
-                           seeds["pipeline"])
+                           seeds["pipeline"], past_observations)
         comparison = CurrentOnlyComparison(
             current.model.first, current.tuning,
             {ref: current.tuning[ref].best.gains for ref in REFERENCES}, {}, current.model)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from nmes.bayes import RunObservation
 from nmes.control import RiseController
 from nmes.identification import IdentificationConfig
 from nmes.pipeline import (
@@ -21,6 +22,7 @@ from nmes.pipeline import (
 from nmes.plant import VirtualKnee
 from nmes.protocols import ControlledRun, IdentificationRun, execute
 from nmes.recordings import Recording
+from nmes.trust import tuning_box
 from nmes.tuning import IgaSettings
 
 TINY = IdentificationConfig(name="tiny", hidden_units=4, objective="free_run", max_epochs=2,
@@ -92,13 +94,19 @@ def knee_history() -> list[HistoryRun]:
 
 def test_prepare_session_trains_reports_on_the_newest_samples_and_ranks_gains(
         knee_history: list[HistoryRun]) -> None:
+    # a safe past step run moves the step's trust region (nmes.trust)
+    evidence = {"step": [RunObservation((3.0, 4.0, 50.0, 2.0), 0, 3.0, 0.8, 0.0)]}
     request = SessionRequest(knee_history, "healthy", 120.0, 200.0, TINY_IGA, seed=7,
-                             config=TINY, references=("step",), duration_s=5.0, members=2)
+                             config=TINY, references=("step",), duration_s=5.0, members=2,
+                             evidence=evidence)
     prepared = prepare_session(request)
     assert prepared.model.recording_ids == ["ident", "tuned"]
     assert len(prepared.model.members) == 2
     assert prepared.tuning["step"].settings["members"] == 2
-    assert prepared.tuning["step"].box == request.box
+    box = prepared.tuning["step"].box
+    assert box == tuning_box(evidence["step"]) and box != tuning_box()
+    assert all(box.contains(np.array([c.gains.as_tuple()]))[0]
+               for c in prepared.tuning["step"].candidates)
     assert [h.role for h in prepared.training] == ["identification", "tuned"]
     report = prepared.model.report
     assert report is not None

@@ -19,6 +19,7 @@ from nmes.simulation import (
     simulate_closed_loop,
     transient_s_of,
 )
+from nmes.trust import tuning_box
 from nmes.tuning import (
     DEFAULT_BOX,
     NON_TRACKING_CENTRE_WEIGHT_DEG,
@@ -322,8 +323,9 @@ def test_cli_prints_ranked_gains(tmp_path: Path, model: NarxMlp,
     costs = [c["cost"] for c in out["candidates"]]
     assert len(costs) == 6 and costs == sorted(costs)
     assert out["condition"] == "sci" and out["evaluations"] == 32
-    # the CLI gives what the API gives for the same seed (the pipeline's box: SPEC 5's)
-    api = tune_iga(model, "step", "sci", seed=3, box=SPEC_BOX, **PW)
+    # the CLI gives what the API gives for the same seed (the pipeline's box: the first
+    # session's trust region, nmes.trust)
+    api = tune_iga(model, "step", "sci", seed=3, box=tuning_box(), **PW)
     assert out["candidates"][0]["gains"] == api.to_dict()["candidates"][0]["gains"]
 
 
@@ -449,3 +451,27 @@ def test_the_pw_variation_term_steers_the_tuner_to_smoother_pw(model: NarxMlp) -
         plain.append(tune_iga(model, "step", seed=seed, pw_variation_weight=0.0, **kw)
                      .best.pw_variation_per_s)
     assert np.mean(smooth) < np.mean(plain)
+
+
+def test_cli_tunes_in_the_pipelines_trust_region_moved_by_safe_gains(
+        tmp_path: Path, model: NarxMlp, capsys: pytest.CaptureFixture[str]) -> None:
+    from nmes.trust import TRUST_ANCHORS
+    from nmes.tuning import trust_region
+
+    path = _model_file(tmp_path, model)
+    args = ["tune", str(path), "--reference", "step", "--rho-min", "120", "--pw-upper", "300",
+            "--seed", "4"]
+    assert main(args) == 0  # default: the first session's trust region
+    out = json.loads(capsys.readouterr().out)
+    assert out["box"] == trust_region(TRUST_ANCHORS).to_dict()
+    assert main([*args, "--safe-gains", "3", "4", "50", "2"]) == 0
+    moved = json.loads(capsys.readouterr().out)
+    region = trust_region([*TRUST_ANCHORS, (3.0, 4.0, 50.0, 2.0)])
+    assert moved["box"] == region.to_dict()
+    gains = np.array([[c["gains"][n] for n in ("alpha1", "alpha2", "ks", "beta")]
+                      for c in moved["candidates"]])
+    assert np.all(region.contains(gains))
+    assert main([*args, "--box", "spec", "--safe-gains", "3", "4", "50", "2"]) == 2
+    assert "--safe-gains applies to --box trust" in capsys.readouterr().err
+    assert main([*args, "--safe-gains", "3", "-4", "50", "2"]) == 2
+    assert "finite positive" in capsys.readouterr().err
