@@ -8,8 +8,9 @@ from sqlalchemy import select
 
 from backend import job_queue
 from backend.models import Job, ModelVersion, Patient, TherapySession, TuningRecord
-from backend.services import flows, jobs, modeling, sessions
+from backend.services import evidence, flows, jobs, modeling, sessions
 from nmes.plant import VirtualKnee
+from nmes.trust import stored_runs_box, tuning_box
 from tests.integration import seeding
 from tests.integration.stack import Stack, count
 from workers import steps
@@ -63,6 +64,13 @@ def test_next_session_is_prepared_from_exactly_the_right_recordings(stack: Stack
             assert t.settings["preset"] == "later-session" and len(iga) == 30
             costs = [c["cost"] for c in iga]
             assert costs == sorted(costs)
+        # each reference was tuned in the trust region its own safe runs moved (nmes.trust)
+        own, _ = evidence.load_evidence(
+            db, patient_id=history.patient_id, population_ids=[],
+            own_ids=evidence.own_run_ids(db, patient_id=history.patient_id))
+        boxes = {t.reference: t.settings["box"] for t in tunings}
+        assert boxes == {ref: stored_runs_box(own, ref).to_dict() for ref in boxes}
+        assert any(b != tuning_box().to_dict() for b in boxes.values())
         # the next session gets them when it reaches tuning
         patient = db.get(Patient, history.patient_id)
         assert patient is not None
