@@ -58,13 +58,15 @@ def settings(world: World) -> Iterator[Any]:
 
 def attempt(url: str, username: str, password: str, forwarded_for: str | None = None) -> int:
     headers = {"X-Forwarded-For": forwarded_for} if forwarded_for else {}
-    for _ in range(30):  # a busy server sheds logins (503, nothing counted): retried
+    # a busy server sheds logins (503, nothing counted): retried as told, for up to 3 min (30
+    # parallel logins on a loaded 2-core machine can be shed more than 30 times in a row)
+    deadline = time.monotonic() + 180.0
+    while True:
         r = httpx.post(url + LOGIN, json={"username": username, "password": password},
                        headers=headers, timeout=60)
-        if r.status_code != 503:
-            break
+        if r.status_code != 503 or time.monotonic() > deadline:
+            return r.status_code
         time.sleep(float(r.headers["retry-after"]))
-    return r.status_code
 
 
 def audit_count(db: Session, action: str) -> int:
