@@ -360,19 +360,17 @@ def test_quick_study_writes_tables_and_plots_and_tracks_at_least_as_often(
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "issue 17 is open: with the ensemble in SPEC 5's box the tuned sine gains are not yet "
-    "better than the empirical sets on the full cohort (seed 0: H2 sine 31.8 -> 47.8 deg summed "
-    "over its five sessions, docs/study.md); the quick cohort's NC check stays a hard test"))
 def test_study_tuned_gains_beat_the_empirical_ones_on_the_virtual_cohort(
         tmp_path: Path) -> None:
     """The paper's claim on the whole virtual cohort (9 subjects, 29 sessions, fixed seed).
 
     The quick cohort (3 sessions) is too small for the bar: one SCI run decides it
-    (docs/study.md, docs/tuning.md). Since issue 17 the pipeline tunes an ensemble in SPEC 5's
-    box; the full study was not re-measured (the shared machine was too loaded) and the quick
-    cohort gave 0.84 (sine) / 0.67 (step) on this family, 1.03 / 0.75 on the held-out one, so
-    the bar is "no worse than the empirical sets", not the former 0.7 of the narrow box.
+    (docs/study.md, docs/tuning.md). With the trust region (issue 17) this command gave
+    tuned / empirical 0.66 (sine) and 0.69 (step), no NC run (docs/study.md). The bar, 0.8,
+    leaves room for what another CPU's floating point does to the trained models (a different
+    model, other gains); a pipeline that lets the models' errors choose again (SPEC 5's whole
+    box gave tuned sine runs worse than the empirical ones on this cohort) fails it. The
+    ranking check is off: it does not change the runs and costs about a third of the time.
     """
     import contextlib
     import io
@@ -380,13 +378,14 @@ def test_study_tuned_gains_beat_the_empirical_ones_on_the_virtual_cohort(
     from nmes_cli.main import main
 
     with contextlib.redirect_stdout(io.StringIO()):
-        assert main(["study", "--seed", "0", "--no-compare", "--out", str(tmp_path)]) == 0
+        assert main(["study", "--seed", "0", "--no-compare", "--ranking-sets", "0",
+                     "--out", str(tmp_path)]) == 0
     doc = json.loads((tmp_path / "study.json").read_text())
     assert len(doc["sessions"]) == 29
     for ref, d in doc["headline"].items():
         emp, tun = d["empirical"], d["tuned"]
         print(ref, "empirical", emp, "tuned", tun)
-        assert tun["mean_rmse_deg"] <= 1.0 * emp["mean_rmse_deg"], (ref, d)
+        assert tun["mean_rmse_deg"] <= 0.8 * emp["mean_rmse_deg"], (ref, d)
         assert tun["nc"] <= emp["nc"], (ref, d)
 
 
