@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -20,10 +19,6 @@ SHARED_DIR = REPO_ROOT.parent / "shared"
 RECORDINGS_DIR = Path(os.environ.get("NMES_RECORDINGS_DIR")
                       or SHARED_DIR / "data" / "eaai2021-recordings")
 
-
-# A test app or process that names no data dir must not write into the checkout's var/ (the
-# check below): for the whole run the default is a directory of its own under the system tmp.
-os.environ.setdefault("NMES_DATA_DIR", tempfile.mkdtemp(prefix="nmes-tests-data-"))
 
 CHECKOUT_DATA_DIR = REPO_ROOT / "var"
 """The app's default data dir (``NMES_DATA_DIR``) in the checkout: tests never write there."""
