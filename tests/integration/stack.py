@@ -169,7 +169,10 @@ def make_stack(name: str, tmp: Path, worker_id: str, extra_env: dict[str, str] |
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
-        worker_app.configure(WorkerSettings())
+        # back to this process's settings, but with a data dir of this stack's: configuring
+        # the filesystem broker creates its folders, and the default data dir is the
+        # checkout's var/ (tests never write there)
+        worker_app.configure(WorkerSettings(NMES_DATA_DIR=tmp / "data-after"))
         if name == "pg_redis":
             _redis_cleanup(queue)
             drop_pg_database(base_pg, pg_name)
