@@ -1,35 +1,61 @@
-"""Optional real-time scheduling of the control thread (Linux ``SCHED_FIFO``).
+"""Optional real-time scheduling of the bridge process (Linux ``SCHED_FIFO``).
 
 On a loaded machine the kernel may wake a normal thread several milliseconds after its
-deadline; a ``SCHED_FIFO`` thread preempts normal ones. The policy applies to the calling
-thread (and threads it creates afterwards), so call :func:`set_realtime` from the control
-thread after the helper threads have started. It needs root or ``CAP_SYS_NICE``; without
-them it returns False and nothing changes. The runner always sleeps to its next deadline, so a
-FIFO control thread uses a few percent of one core.
+deadline; a ``SCHED_FIFO`` thread preempts normal ones. That is not enough in a Python
+process: the control thread needs the GIL at every tick, and a normal-priority thread of the
+same process that holds it (the uploader encoding a chunk, a device reader) may be preempted by
+the machine's other processes while it holds it, so the control thread waits as long as that
+thread is off the CPU (priority inversion). Measured with a 200 Hz FIFO loop beside one
+normal thread doing JSON work, 12 CPU-burning processes on 2 cores: lateness p99 37-39 ms,
+max 56-63 ms; with that thread under ``SCHED_FIFO`` at a lower priority, p99 6-7 ms, max
+8.5 ms; with a 1 ms switch interval besides, p99 3 ms (``nmes bench bridge`` measures the
+bridge's own loop).
+
+:func:`set_process_realtime` therefore puts the calling (control) thread at
+:data:`CONTROL_PRIORITY` and every other thread of the process at :data:`HELPER_PRIORITY`:
+a helper that holds the GIL is never preempted by a normal process, only by the control
+thread, and gives the GIL up within one switch interval. The helpers only wait for I/O or for
+work, so this costs the machine little. A thread the control thread creates later inherits
+its priority and calls :func:`as_helper`. It needs root or ``CAP_SYS_NICE``; without them
+nothing changes and the functions return False.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import sys
+import threading
 
 log = logging.getLogger(__name__)
 
-DEFAULT_PRIORITY = 10
+CONTROL_PRIORITY = 10
+"""``SCHED_FIFO`` priority of the control thread."""
+HELPER_PRIORITY = 5
+"""``SCHED_FIFO`` priority of the bridge's other threads: below the control thread, above
+every normal process."""
+DEFAULT_PRIORITY = CONTROL_PRIORITY
+SWITCH_INTERVAL_S = 0.001
+"""The interpreter's switch interval in a real-time process: how long a helper may keep the
+GIL once the control thread asks for it (Python's default is 5 ms)."""
+_NORMAL_SWITCH_INTERVAL_S = sys.getswitchinterval()
 
 
-def set_realtime(priority: int | None = DEFAULT_PRIORITY) -> bool:
-    """Put the calling thread in ``SCHED_FIFO`` at ``priority`` (None: back to normal).
+def set_realtime(priority: int | None = DEFAULT_PRIORITY, *, thread_id: int = 0) -> bool:
+    """Put a thread in ``SCHED_FIFO`` at ``priority`` (None: back to normal).
 
-    Returns True on success, False if the platform or the permissions do not allow it.
+    ``thread_id``: the native id of the thread (0: the calling one). Returns True on
+    success, False if the platform or the permissions do not allow it (or the thread is gone).
     """
     if not hasattr(os, "sched_setscheduler"):
         return False
     try:
         if priority is None:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            os.sched_setscheduler(thread_id, os.SCHED_OTHER, os.sched_param(0))
         else:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            os.sched_setscheduler(thread_id, os.SCHED_FIFO, os.sched_param(priority))
+    except ProcessLookupError:  # the thread ended meanwhile
+        return False
     except (OSError, ValueError) as exc:
         log.warning("real-time scheduling not available: %s", exc)
         return False
@@ -39,3 +65,39 @@ def set_realtime(priority: int | None = DEFAULT_PRIORITY) -> bool:
 def is_realtime() -> bool:
     """True if the calling thread runs under ``SCHED_FIFO``."""
     return hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) == os.SCHED_FIFO
+
+
+def _other_thread_ids() -> list[int]:
+    me = threading.get_native_id()
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task") if int(t) != me]
+    except OSError:  # no /proc: the threads Python knows
+        return [t.native_id for t in threading.enumerate()
+                if t.native_id is not None and t.native_id != me]
+
+
+def set_process_realtime() -> bool:
+    """The calling thread at :data:`CONTROL_PRIORITY`, every other thread of the process at
+    :data:`HELPER_PRIORITY`, and a 1 ms switch interval.
+
+    Returns False (and changes nothing) if the system refuses ``SCHED_FIFO``.
+    """
+    if not set_realtime(CONTROL_PRIORITY):
+        return False
+    for thread_id in _other_thread_ids():
+        set_realtime(HELPER_PRIORITY, thread_id=thread_id)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    return True
+
+
+def clear_process_realtime() -> None:
+    """Every thread of the process back to normal scheduling, the default switch interval."""
+    for thread_id in [0, *_other_thread_ids()]:
+        set_realtime(None, thread_id=thread_id)
+    sys.setswitchinterval(_NORMAL_SWITCH_INTERVAL_S)
+
+
+def as_helper() -> None:
+    """In a thread that inherited the control thread's priority: drop to the helpers'."""
+    if is_realtime():
+        set_realtime(HELPER_PRIORITY)

@@ -26,7 +26,7 @@ from bridge.journal import (
     JournalWriter,
 )
 from bridge.plan import RunPlan
-from bridge.realtime import is_realtime, set_realtime
+from bridge.realtime import as_helper
 from bridge.runner import RunEnd, Runner, SampleHook
 from bridge.safety import LinkMonitor, PlanRefusedError, SafetyConfig, StopCause, StopSignal
 from bridge.uploader import Uploader, backoff_delay_s
@@ -96,8 +96,7 @@ class _CommandPoller(threading.Thread):
         self.done = threading.Event()
 
     def run(self) -> None:
-        if is_realtime():  # inherited from the control thread: this one only waits for I/O
-            set_realtime(None)
+        as_helper()  # created by the control thread, whose priority it inherited
         while not self.done.is_set():
             try:
                 resp = self.client.commands(self.run_id, self.wait_s)

@@ -2,19 +2,25 @@
 
 Consecutive controlled runs of 60 s (the protocol's length) on the real monotonic clock, with
 the journal on (chunks committed by the writer thread to SQLite in WAL mode), until
-``--duration-s`` (default 600 s) of control has run. Runs alternate between normal scheduling
-and a ``SCHED_FIFO`` control thread (``nmes bridge --realtime``), so both see the same
-background load; when FIFO is not permitted every run is normal. Per variant: missed
-deadlines (goal < 0.1 %), tick compute p50 / p99 (goal p99 < 1 ms; it includes the virtual
-knee's integration, which real hardware replaces with I/O) and wake-up lateness (jitter),
-as medians over runs plus the aggregate.
+``--duration-s`` (default 600 s) of control has run. Beside the loop a helper thread does
+the GIL work of a busy bridge helper (JSON encoding of chunk-sized payloads every 50 ms, the
+uploader's kind of work, heavier), because what delays a Python control thread on a loaded
+machine is a helper preempted while it holds the GIL (bridge/realtime.py). Runs cycle through
+three variants, so all see the same background load: normal scheduling, a ``SCHED_FIFO``
+control thread alone (helpers normal) and the bridge's policy (``nmes bridge``: helpers
+FIFO at a lower priority, 1 ms switch interval); when FIFO is not permitted every run is
+normal. Per variant: missed deadlines (goal < 0.1 %), tick compute p50 / p99 (goal
+p99 < 1 ms; it includes the virtual knee's integration, which real hardware replaces with
+I/O) and wake-up lateness (jitter), as medians over runs plus the aggregate.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +28,16 @@ RUN_S = 60.0
 """Length of one run of the soak (s); --duration-s below 2 runs gives one variant only."""
 GOAL_MISSED_FRACTION = 0.001
 GOAL_TICK_P99_MS = 1.0
+VARIANTS = ("normal", "fifo_control", "fifo")
+"""Normal scheduling, a FIFO control thread alone, the bridge's process policy."""
+
+
+def helper_load(stop: threading.Event) -> None:
+    """GIL work of a busy helper thread until ``stop``: encode and decode chunk-sized JSON."""
+    payload = [{"t_s": k * 0.005, "ref_deg": 20.0, "angle_deg": 19.5, "pw_us": 120.0}
+               for k in range(3000)]
+    while not stop.wait(0.05):
+        json.loads(json.dumps(payload))
 
 
 def soak_plan(run_id: int, duration_s: float) -> dict[str, Any]:
@@ -40,17 +56,21 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from bridge.drivers import SimulatedDevice
     from bridge.journal import ChunkBuffer, Journal, JournalWriter
     from bridge.plan import RunPlan
-    from bridge.realtime import set_realtime
+    from bridge.realtime import clear_process_realtime, set_process_realtime, set_realtime
     from bridge.runner import Runner
     from bridge.safety import MAX_PW_HOLD_LIMIT_S, SafetyConfig
 
     total_s = float(getattr(args, "duration_s", None) or 600.0)
-    run_s = min(RUN_S, total_s / 2)  # at least one run of each variant
+    run_s = min(RUN_S, total_s / 3)  # at least one run of each variant
     clock = MonotonicClock()
     # the soak measures the loop: the hold rule at its widest, so that it seldom stops itself
     config = SafetyConfig(link_lost_s=None, max_pw_hold_s=MAX_PW_HOLD_LIMIT_S)
-    outcomes: dict[str, list[Any]] = {"normal": [], "fifo": []}
+    outcomes: dict[str, list[Any]] = {v: [] for v in VARIANTS}
     fifo_ok = set_realtime() and set_realtime(None)
+    stop_load = threading.Event()
+    load = threading.Thread(target=helper_load, args=(stop_load,), name="helper-load",
+                            daemon=True)
+    load.start()
     with tempfile.TemporaryDirectory() as tmp:
         journal = Journal(Path(tmp) / "journal.sqlite3")
         writer = JournalWriter(journal)
@@ -60,22 +80,24 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         while remaining > 1e-9:
             run_id += 1
             plan_json = soak_plan(run_id, min(run_s, remaining))
-            variant = "fifo" if fifo_ok and run_id % 2 == 0 else "normal"
+            variant = VARIANTS[(run_id - 1) % len(VARIANTS)] if fifo_ok else "normal"
             journal.open_run(run_id, plan_json)
             buf = ChunkBuffer(run_id, writer)
-            if variant == "fifo":
+            if variant == "fifo_control":
                 set_realtime()
+            elif variant == "fifo":
+                set_process_realtime()
             try:
                 outcome = runner.execute(RunPlan.from_json(plan_json, config), buf)
             finally:
-                if variant == "fifo":
-                    set_realtime(None)
+                clear_process_realtime()
             outcomes[variant].append(outcome)
             buf.flush()
             writer.submit("finish_run", run_id, {"status": outcome.status})
             remaining -= run_s
             sim.knee.rest(0.0)
         writer.close()
+        stop_load.set()
         journaled = sum(len(c["t_s"]) for r in range(1, run_id + 1)
                         for c in journal.chunks_of(r))
         journal.close()

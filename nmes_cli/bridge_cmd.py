@@ -122,14 +122,15 @@ def run(args: argparse.Namespace) -> int:
 
 def realtime_note(args: argparse.Namespace) -> str:
     """Put the control thread under SCHED_FIFO when asked and allowed; say what happened."""
-    from bridge.realtime import set_realtime
+    from bridge.realtime import set_process_realtime
 
     late = (f"on a loaded PC ticks may be late; a run stops only if its PW is held "
             f"> {args.max_pw_hold_ms:g} ms")
     if not args.realtime:
         return f"real-time scheduling off (--no-realtime): {late}"
-    if set_realtime():
-        return "real-time scheduling: the control thread runs under SCHED_FIFO"
+    if set_process_realtime():
+        return ("real-time scheduling: the control thread runs under SCHED_FIFO (the "
+                "bridge's other threads too, at a lower priority)")
     return (f"real-time scheduling refused by the system (needs root or CAP_SYS_NICE), running "
             f"without: {late}")
 

@@ -19,6 +19,7 @@ import pytest
 
 from bridge.clock import MonotonicClock
 from bridge.drivers import SimulatedDevice
+from bridge.realtime import clear_process_realtime, set_process_realtime
 from bridge.runner import RunEnd
 from bridge.safety import SafetyConfig
 from bridge.service import Bridge, BridgeConfig
@@ -49,9 +50,15 @@ class BridgeThread:
         self.thread.start()
 
     def _run(self) -> None:
-        deadline = time.monotonic() + 20.0
-        while self.outcome is None and time.monotonic() < deadline:
-            self.outcome = self.bridge.claim_and_run(2.0)
+        # the scheduling `nmes bridge` uses (this thread is the control thread, the test's
+        # own threads share its GIL as a bridge's helpers do); nothing changes without root
+        set_process_realtime()
+        try:
+            deadline = time.monotonic() + 20.0
+            while self.outcome is None and time.monotonic() < deadline:
+                self.outcome = self.bridge.claim_and_run(2.0)
+        finally:
+            clear_process_realtime()
 
     def join(self, timeout_s: float = 60.0) -> RunEnd:
         self.thread.join(timeout_s)
