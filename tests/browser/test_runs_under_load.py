@@ -48,12 +48,6 @@ def cpu_load(processes: Processes) -> list[subprocess.Popen[bytes]]:
             for i in range(BURNERS)]
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "issue 13, Outcome 4 is open: in the fresh-clone CI run of 2026-12-17 (make test, 2 cores) "
-    "the first run stopped at 0.6 s (angle_out_of_range) and the second at 22.3 s "
-    "(deadline_missed, 38 missed ticks) although the control thread ran under SCHED_FIFO; it "
-    "passed in the CI run before. Not yet explained (a GIL held by a non-real-time thread of "
-    "the bridge is one hypothesis); the test stays in make test and reports XPASS when it holds"))
 def test_two_60_s_runs_complete_while_the_machine_is_loaded(stack: Stack, cpu_load: Any) -> None:
     _, sid = controlled_session(stack, code="LOAD1", condition="healthy")
     client = api_client(stack, "clin_a")
