@@ -173,21 +173,21 @@ def train_session_model(history: Sequence[HistoryRun], *,
 
 def rank_gains(model: ModelEnsemble | TrainedModel, *, reference: str, condition: str,
                rho_min_us: float, pw_upper_us: float, preset: str | IgaSettings, seed: int,
-               duration_s: float | None = None, box: GainBox | None = None,
+               box: GainBox, duration_s: float | None = None,
                uncertainty_k: float = UNCERTAINTY_K,
                progress: Callable[[int, float], None] | None = None) -> TuningResult:
     """The tuner's ranked gain candidates of one reference on ``model`` (an ensemble).
 
     ``rho_min_us`` is PW0 of the controlled run, ``pw_upper_us`` the session's upper bound;
     ``preset`` :data:`FIRST_SESSION`, :data:`LATER_SESSION` or explicit IGA settings;
-    ``duration_s`` the run length (default the condition's); ``box`` the gain box (default
-    :func:`tuning_box` without evidence: the first session's trust region);
+    ``box`` the gain box (the method: :meth:`SessionRequest.box_of`, the trust region of
+    :func:`tuning_box`); ``duration_s`` the run length (default the condition's);
     ``uncertainty_k`` the k of the members' mean + k std. Candidates are ranked on the
     float64 reference path, best first, each with its simulated response and uncertainty.
     """
     return tune_iga(model.narx, reference, condition, pw0_us=float(rho_min_us),
                     pw_upper_us=float(pw_upper_us), preset=preset, seed=int(seed),
-                    duration_s=duration_s, box=box if box is not None else tuning_box(),
+                    duration_s=duration_s, box=box,
                     uncertainty_k=uncertainty_k, progress=progress)
 
 
@@ -227,6 +227,13 @@ class SessionRequest:
     box: GainBox | None = None
     uncertainty_k: float = UNCERTAINTY_K
     evidence: Mapping[str, Sequence[RunObservation]] | None = None
+
+    def box_of(self, reference: str) -> GainBox:
+        """The tuner's gain box of ``reference``: :attr:`box`, else the trust region of the
+        reference's evidence (:func:`tuning_box`; the first session's without any)."""
+        if self.box is not None:
+            return self.box
+        return tuning_box((self.evidence or {}).get(reference, ()))
 
     def __post_init__(self) -> None:
         unknown = [r for r in self.references if r not in REFERENCES]
@@ -274,8 +281,7 @@ def prepare_session(request: SessionRequest, *,
                 model, reference=ref, condition=request.condition,
                 rho_min_us=request.rho_min_us, pw_upper_us=request.pw_upper_us,
                 preset=request.preset, seed=seeds.tune[ref], duration_s=request.duration_s,
-                box=request.box if request.box is not None else tuning_box(
-                    (request.evidence or {}).get(ref, ())),
+                box=request.box_of(ref),
                 uncertainty_k=request.uncertainty_k,
                 progress=tuning_progress(ref) if tuning_progress is not None else None)
     return PreparedSession(model, training_runs(request.history), tuning, seeds)

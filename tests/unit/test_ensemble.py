@@ -161,9 +161,10 @@ def test_identify_writes_the_ensemble_that_tune_and_simulate_read(
     assert {"cost_std", "spread_deg", "uncertain"} <= set(best)
     # the pipeline's selection, exactly
     from nmes.pipeline import rank_gains
+    from nmes.trust import tuning_box
 
     api = rank_gains(ensemble, reference="step", condition="healthy", rho_min_us=120.0,
-                     pw_upper_us=300.0, preset="first-session", seed=1)
+                     pw_upper_us=300.0, preset="first-session", seed=1, box=tuning_box())
     assert best["gains"] == api.to_dict()["candidates"][0]["gains"]
     gains = [str(best["gains"][k]) for k in ("alpha1", "alpha2", "ks", "beta")]
     assert main(["simulate", str(out), "--reference", "step", "--gains", *gains, *pw,
