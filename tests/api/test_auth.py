@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 from fastapi.testclient import TestClient
 
 from backend.auth import CSRF_COOKIE, CSRF_HEADER, SESSION_COOKIE
@@ -42,6 +43,7 @@ def test_logout_ends_the_session(world: World) -> None:
     assert client.get("/api/v1/auth/me").status_code == 401
 
 
+@pytest.mark.slow
 def test_failed_logins_are_throttled_per_user_and_address(world: World) -> None:
     client = TestClient(world.app)
     for _ in range(5):

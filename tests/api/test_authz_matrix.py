@@ -180,6 +180,7 @@ def _url(path: str, params: dict[str, int]) -> str:
     return re.sub(r"\{(\w+)\}", lambda m: str(params[m.group(1)]), path)
 
 
+@pytest.mark.slow
 def test_authorization_matrix(world: World, params: dict[str, int]) -> None:
     routes = sorted(app_routes(world), key=lambda r: r[1].endswith("/logout"))  # logout last
     failures = []

@@ -13,6 +13,7 @@ from backend.services import accounts
 from nmes_cli.main import main
 
 
+@pytest.mark.slow
 def test_migrate_then_create_admin(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                    capsys: pytest.CaptureFixture[str]) -> None:
     url = f"sqlite:///{tmp_path}/new/nmes.sqlite3"

@@ -40,6 +40,7 @@ def test_import_real_recording_computes_the_papers_metrics(
     assert [t["id"] for t in train] == [run["id"]]
 
 
+@pytest.mark.slow
 def test_empirical_import_is_not_training_data(world: World, recordings_dir: Path) -> None:
     import_file(world, next(recordings_dir.glob("*_empirical.csv")), role="empirical")
     train = world.client("clinician").get(
@@ -62,6 +63,7 @@ def test_bad_csv_is_rejected_with_the_line(world: World, text: str, message: str
     assert clin.get(f"/api/v1/patients/{world.ids['patient']}/training-runs").json() == []
 
 
+@pytest.mark.slow
 def test_export_zip_round_trips_the_recordings(world: World, recordings_dir: Path) -> None:
     path = sorted(recordings_dir.glob("*.csv"))[0]
     run = import_file(world, path)

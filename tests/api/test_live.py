@@ -81,6 +81,7 @@ def _redis_available() -> bool:
         return False
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not _redis_available(), reason="Redis not reachable")
 def test_live_stream_through_redis_between_two_app_processes(
         world: World, migrated_url: str, db: Any, tmp_path: Path) -> None:

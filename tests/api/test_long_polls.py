@@ -70,6 +70,7 @@ def wait_open_polls(app: FastAPI, device_id: int, n: int) -> None:
         time.sleep(0.01)
 
 
+@pytest.mark.slow
 def test_an_idle_commands_poll_reads_the_run_only_at_the_safety_interval(world: World) -> None:
     rid = claim_and_start(world)["run_id"]
     wait_s = 3.0
@@ -114,6 +115,7 @@ def test_polls_per_device_are_limited(world: World, no_safety_check: None) -> No
     wait_open_polls(world.app, device_id, 0)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not _redis_available(), reason="Redis not reachable")
 def test_a_stop_in_one_process_wakes_the_poll_in_another(world: World, migrated_url: str,
                                                          db: Any, no_safety_check: None,

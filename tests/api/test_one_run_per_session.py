@@ -149,6 +149,7 @@ def test_a_run_is_complete_only_once_it_reached_its_plan(status: str, stop_t_s: 
     assert run.complete is complete
 
 
+@pytest.mark.slow
 def test_comfort_and_notes_are_stored_per_run_and_session_and_shown(world: World) -> None:
     clin, sid = world.client("clinician"), world.ids["session"]
     rid = world.ids["run"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -9,6 +10,7 @@ from backend.models import AuditEntry
 from tests.api.world import World
 
 
+@pytest.mark.slow
 def test_a_clinic_admin_sees_and_manages_their_own_clinic_only(world: World,
                                                                 db: Session) -> None:
     b_admin, ids = world.client("clinic_admin"), world.ids

@@ -79,6 +79,7 @@ def test_a_silent_device_loses_its_run_and_its_journal_still_arrives(world: Worl
     assert r.status_code == 409 and "beyond" in r.json()["detail"]
 
 
+@pytest.mark.slow
 def test_heartbeats_and_polls_naming_the_run_renew_its_lease(world: World, db: Session) -> None:
     rid = claim_and_start(world)["run_id"]
     dev = world.client("device")

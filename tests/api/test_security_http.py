@@ -65,6 +65,7 @@ def _assert_security_headers(headers: object, *, no_store: bool = True) -> None:
         assert h["cache-control"] == "no-store"  # type: ignore[index]
 
 
+@pytest.mark.slow
 def test_every_kind_of_answer_has_the_security_headers(world: World) -> None:
     clinician, anon = world.client("clinician"), world.client("anon")
     pid = world.ids["patient"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import pytest
 from fastapi.testclient import TestClient
 
 from tests.api.world import World, chunk_body
@@ -34,6 +35,7 @@ def post(client: TestClient, url: str, body: dict[str, Any] | None = None,
     return r.json()  # type: ignore[no-any-return]
 
 
+@pytest.mark.slow
 def test_full_first_session_then_second_skips_identification(world: World) -> None:
     clin, sid = world.client("clinician"), world.ids["session"]
     base = f"/api/v1/sessions/{sid}"

@@ -200,6 +200,7 @@ def committed_chunks(path: Path) -> int:
         return 0
 
 
+@pytest.mark.slow
 def test_journaled_samples_survive_a_killed_bridge_and_are_delivered(
         tmp_path: Path, processes: Processes) -> None:
     path = tmp_path / "journal.db"

@@ -150,6 +150,7 @@ def test_the_adapter_keeps_its_own_hard_limits(emulator: RehaStim2Emulator,
     assert emulator.violations == []
 
 
+@pytest.mark.slow
 def test_the_watchdog_keeps_stimulation_alive_while_the_bridge_is(
         emulator: RehaStim2Emulator, stim: RehaStim2Stimulator) -> None:
     arm(stim)

@@ -33,6 +33,7 @@ def auto_plan(condition: str) -> dict[str, object]:
 @pytest.mark.parametrize(("family", "condition"), [("knee", "sci")] + [
     pytest.param(family, condition, marks=pytest.mark.slow) for family in sorted(FAMILIES)
     for condition in ("healthy", "sci") if (family, condition) != ("knee", "sci")])
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [3])
 def test_the_automatic_search_finds_rho_max_within_its_plan(
         tmp_path: Path, family: str, condition: str, seed: int) -> None:
@@ -47,6 +48,7 @@ def test_the_automatic_search_finds_rho_max_within_its_plan(
     assert not result["advise_raise_current"]
 
 
+@pytest.mark.slow
 def test_each_rest_counts_down_and_names_the_next_step(tmp_path: Path) -> None:
     rig = Rig(tmp_path, condition="sci", seed=1)
     outcome, _ = rig.run(auto_plan("sci"))

@@ -93,6 +93,7 @@ def known_env_names() -> set[str]:
     return names
 
 
+@pytest.mark.slow
 def test_the_known_names_come_from_the_code() -> None:
     names = known_env_names()
     # a sample of each source, so that the checks below compare against something real
@@ -110,6 +111,7 @@ def test_the_services_are_the_production_stack(compose: dict[str, Any]) -> None:
 # the API's container in the fast tier, the others with the slow tests
 @pytest.mark.parametrize("name", [pytest.param(name, marks=[] if name == "api" else
                                                pytest.mark.slow) for name in APP_SERVICES])
+@pytest.mark.slow
 def test_every_variable_set_in_an_app_container_is_read_by_the_app(
         compose: dict[str, Any], name: str) -> None:
     env = compose["services"][name].get("environment") or {}

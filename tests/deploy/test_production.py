@@ -34,6 +34,7 @@ def test_production_refuses_to_start_with_the_default_secret(command: list[str],
 
 @pytest.mark.parametrize("command", [
     ["serve", "--no-migrate"], pytest.param(["migrate"], marks=pytest.mark.slow)])
+@pytest.mark.slow
 def test_production_refuses_a_short_secret(command: list[str], tmp_path: Path) -> None:
     env = base_env(NMES_ENV="production", DATABASE_URL=f"sqlite:///{tmp_path / 'x.sqlite3'}",
                    NMES_DATA_DIR=str(tmp_path), SECRET_KEY="x")

@@ -81,6 +81,7 @@ def optimise(patient, start_z, n_steps, *, prior=None, population=(), seed=0, sa
 START = [np.array([0.3, 0.3, 0.6, 0.5]), np.array([0.15, 0.2, 0.6, 0.2])]
 
 
+@pytest.mark.slow
 def test_it_finds_the_minimum_of_a_known_function_within_15_runs():
     patient = Patient()
     obs, _ = optimise(patient, START, 15)
@@ -132,6 +133,7 @@ def test_a_learned_unsafe_region_is_refused_even_when_the_model_says_it_is_safe(
     assert p.p_saturation <= 0.05
 
 
+@pytest.mark.slow
 def test_population_prior_helps_the_first_proposals_of_a_new_patient():
     rng = np.random.default_rng(3)
     population = []

@@ -89,6 +89,7 @@ def test_the_model_best_is_assessed_by_the_same_gps_with_what_it_rests_on():
     assert p.runs_near >= 1 and p.to_dict()["assessments"][0]["runs_near"] == 0
 
 
+@pytest.mark.slow
 def test_session_proposal_on_a_model_from_stored_runs_of_a_virtual_knee():
     knee = VirtualKnee.from_preset("healthy", 3)
     runs = []

@@ -65,6 +65,7 @@ def test_reset_restarts_the_run() -> None:
     assert first == again
 
 
+@pytest.mark.slow
 def test_batched_equals_scalar_for_16_random_gain_sets() -> None:
     n = 16
     rng = np.random.default_rng(7)
@@ -130,6 +131,7 @@ angle = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64),
        upper=st.floats(min_value=1.0, max_value=STIMULATOR_PW_LIMIT_US),
        pw0_frac=st.floats(min_value=0.0, max_value=1.0),
        samples=st.lists(st.tuples(angle, angle), min_size=1, max_size=60))
+@pytest.mark.slow
 def test_pw_always_within_bounds_and_never_nan(
     gains: tuple[float, float, float, float], upper: float, pw0_frac: float,
     samples: list[tuple[float, float]],

@@ -155,6 +155,7 @@ def test_same_seed_same_model_other_seed_other_model() -> None:
         assert not np.array_equal(a.narx.w1, c.narx.w1)
 
 
+@pytest.mark.slow
 def test_progress_reports_a_falling_loss_and_can_cancel() -> None:
     runs = [synthetic_run(1, 10.0)]
     seen: list[tuple[int, float]] = []
@@ -200,6 +201,7 @@ def test_restarts_keep_the_best_validated_network_deterministically() -> None:
     assert scores[1] <= scores[0] * (1 + 1e-5)
 
 
+@pytest.mark.slow
 def test_one_step_model_fits_a_synthetic_plant() -> None:
     runs = [synthetic_run(i, 20.0) for i in range(3)]
     model = train(runs[:2], dataclasses.replace(SMALL, max_epochs=20), holdout=runs[2:])
@@ -220,6 +222,7 @@ def narrow_run(seed: int, duration_s: float = 12.0) -> Recording:
     return rec(r.t_s, pw, theta, r.name)
 
 
+@pytest.mark.slow
 def test_monotone_pw_model_never_falls_as_pw_rises() -> None:
     cfg = dataclasses.replace(SMALL_FREE, monotone_pw=True, hidden_units=16)
     narx = train([narrow_run(1)], cfg).narx
@@ -338,6 +341,7 @@ def test_report_persistence_and_units() -> None:
 
 # --- nmes identify --------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_cli_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     paths = []
     for i in range(2):

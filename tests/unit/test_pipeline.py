@@ -92,6 +92,7 @@ def knee_history() -> list[HistoryRun]:
     return runs
 
 
+@pytest.mark.slow
 def test_prepare_session_trains_reports_on_the_newest_samples_and_ranks_gains(
         knee_history: list[HistoryRun]) -> None:
     # a safe past step run moves the step's trust region (nmes.trust)

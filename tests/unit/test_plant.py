@@ -110,6 +110,7 @@ def test_damping_dissipates_energy(name: str) -> None:
     assert energy[-1] < 0.05 * energy[0]
 
 
+@pytest.mark.slow
 def test_fatigue_falls_under_stimulation_and_recovers_at_rest() -> None:
     knee = VirtualKnee.from_preset("sci", 2)
     assert knee.fatigue == 1.0
@@ -138,6 +139,7 @@ def step_run_mean_pw(knee: VirtualKnee) -> float:
     return float(np.mean(rec.pw_us))
 
 
+@pytest.mark.slow
 def test_rest_between_runs_matters() -> None:
     rested, tired = quiet("sci", 5), quiet("sci", 5)
     first = step_run_mean_pw(rested)

@@ -125,6 +125,7 @@ def test_step_test_executes_constant_pw() -> None:
     assert angle_reached_deg(rec) > 5.0
 
 
+@pytest.mark.slow
 def test_rho_tests_on_the_virtual_knee() -> None:
     knee = VirtualKnee.from_preset("healthy", 8)
     result, recordings = run_rho_tests(knee, "healthy")
@@ -155,6 +156,7 @@ def test_controlled_run_uses_references_and_converts_to_rad() -> None:
         ControlledRun(ctrl, "ramp", "sci")
 
 
+@pytest.mark.slow
 def test_controlled_run_tracks_on_the_virtual_knee() -> None:
     knee = VirtualKnee.from_preset("healthy", 2)
     result, _ = run_rho_tests(knee, "healthy")

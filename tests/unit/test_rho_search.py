@@ -38,6 +38,7 @@ def fresh_angle_deg(family: str, condition: str, seed: int, pw_us: float) -> flo
 @pytest.mark.parametrize(("family", "condition"), [("knee", "sci")] + [
     pytest.param(family, condition, marks=pytest.mark.slow) for family in sorted(FAMILIES)
     for condition in ("healthy", "sci") if (family, condition) != ("knee", "sci")])
+@pytest.mark.slow
 def test_the_search_reaches_rho_max_within_its_plan(family: str, condition: str) -> None:
     theta_max = THETA_MAX_DEG[condition]
     for seed in SEEDS:

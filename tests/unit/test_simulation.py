@@ -256,6 +256,7 @@ def test_bad_inputs_are_rejected(model: NarxMlp) -> None:
         closed_loop_cost([1.0, 2.0], [0.0, 0.0], [[0.0, 0.0]], 0.0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("reference", ["sine", "step"])
 def test_time_input_fast_path_within_tolerance_and_time_matters(reference: str) -> None:
     model = first_order_model(pw_lags=2, angle_lags=2, time_input=True)

@@ -254,6 +254,7 @@ def test_tune_iga_result(model: NarxMlp) -> None:
     assert "angle_deg" not in res.to_dict()["candidates"][0]
 
 
+@pytest.mark.slow
 def test_same_seed_same_result(model: NarxMlp) -> None:
     a = tune_iga(model, "sine", seed=7, duration_s=10.0, **PW)
     b = tune_iga(model, "sine", seed=7, duration_s=10.0, **PW)
@@ -313,6 +314,7 @@ def _model_file(tmp_path: Path, narx: NarxMlp) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_cli_prints_ranked_gains(tmp_path: Path, model: NarxMlp,
                                  capsys: pytest.CaptureFixture[str]) -> None:
     path = _model_file(tmp_path, model)
@@ -453,6 +455,7 @@ def test_the_pw_variation_term_steers_the_tuner_to_smoother_pw(model: NarxMlp) -
     assert np.mean(smooth) < np.mean(plain)
 
 
+@pytest.mark.slow
 def test_cli_tunes_in_the_pipelines_trust_region_moved_by_safe_gains(
         tmp_path: Path, model: NarxMlp, capsys: pytest.CaptureFixture[str]) -> None:
     from nmes.trust import TRUST_ANCHORS
