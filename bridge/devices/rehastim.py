@@ -100,8 +100,9 @@ class RehaStim2Stimulator:
         self._reader.start()
         if not self._connected.wait(connect_timeout_s):
             self.close()
+            reason = f": {self._error}" if self._error else ""
             raise StimulatorError(f"no Init from the RehaStim2 within {connect_timeout_s:g} s "
-                                  "(is it switched on, in ScienceMode, on this port?)")
+                                  f"(is it switched on, in ScienceMode, on this port?){reason}")
         self._writer.start()
 
     # ------------------------------------------------------------------ Stimulator protocol
