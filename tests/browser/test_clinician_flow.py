@@ -148,9 +148,12 @@ def do_tuning(page: Any, shots: Shots, *, expect_prepared: bool) -> None:
     page.wait_for_load_state("load")
     page.wait_for_timeout(1000)
     assert page.locator(".candidates").count() == 2  # sine and step
-    # pick the second-best sine candidate from the keyboard, keep the best step one
-    page.focus("#pick-" + page.get_attribute(".candidates[data-reference=sine]", "data-tuning")
-               + "-1")
+    # pick the second-best sine candidate from the keyboard (the only one when the tuner's
+    # candidates were all near-duplicates, merged into one), keep the best step one
+    sine_tuning = page.get_attribute(".candidates[data-reference=sine]", "data-tuning")
+    n_sine = page.locator(f"[id^='pick-{sine_tuning}-']:not([id$='-bayes'])").count()
+    assert n_sine >= 1, "no sine candidate to pick"
+    page.focus(f"#pick-{sine_tuning}-{min(1, n_sine - 1)}")
     page.keyboard.press("Space")
     shots(page, "tuning_candidates")
     page.click("#use-gains")
