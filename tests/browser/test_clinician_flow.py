@@ -100,7 +100,9 @@ def do_setup_and_motor_point(page: Any, shots: Shots, *, stored_spot: bool) -> N
 
 
 def do_rho_tests(page: Any, shots: Shots) -> None:
-    for n, pw in enumerate((160, 220, 280, 340, 390)):  # from below rho_min up
+    # from below rho_min up: 160 us reached 10.6 deg (above theta_min) in one run on a loaded
+    # machine, which left rho_min without a step below it; 100 us stays below
+    for n, pw in enumerate((100, 160, 220, 280, 340, 390)):
         page.fill("#pw_us", str(pw))
         page.click("#run-rho")
         confirm_run(page)
