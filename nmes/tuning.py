@@ -58,6 +58,30 @@ GAIN_NAMES = paper.GAIN_NAMES
 DUPLICATE_TOL = 1e-3
 """Two gain sets are duplicates when every gene differs by at most this fraction of the box."""
 
+CANDIDATE_SEPARATION = 0.03
+"""Two candidates are one choice for the clinician when every gain differs by less than this
+fraction of the paper's range of that gain (:data:`nmes.paper.TUNED_GAIN_RANGES`): the IGA
+returns candidates at least this far apart where the gains it evaluated allow, and the tuning
+page merges closer ones."""
+
+PAPER_GAIN_WIDTH = np.array([paper.TUNED_GAIN_RANGES[k][1] - paper.TUNED_GAIN_RANGES[k][0]
+                             for k in GAIN_NAMES])
+"""Width of the paper's range of each gain (alpha1, alpha2, ks, beta)."""
+
+
+def gain_separation(genes: npt.ArrayLike, others: npt.ArrayLike) -> FloatArray:
+    """How far ``genes`` lies from each row of ``others``: the largest gain difference, as a
+    fraction of that gain's :data:`PAPER_GAIN_WIDTH` (one value per row; empty if no row)."""
+    rows = np.asarray(others, dtype=np.float64).reshape(-1, 4)
+    diff = np.abs(rows - np.asarray(genes, dtype=np.float64)) / PAPER_GAIN_WIDTH
+    return np.asarray(diff.max(axis=1) if rows.size else np.empty(0))
+
+
+def is_separate(genes: npt.ArrayLike, kept: npt.ArrayLike) -> bool:
+    """Whether ``genes`` is a choice of its own beside every row of ``kept``
+    (:data:`CANDIDATE_SEPARATION`)."""
+    return bool(np.all(gain_separation(genes, kept) >= CANDIDATE_SEPARATION))
+
 
 @dataclass(frozen=True)
 class GainBox:
@@ -750,9 +774,10 @@ def run_iga(evaluate: Evaluate, box: GainBox, settings: IgaSettings, rng: np.ran
             progress: ProgressCallback | None = None) -> tuple[FloatArray, FloatArray]:
     """All k restarts of (II) + (III) on any objective; returns up to Ng distinct finalists.
 
-    The finalists are the complete GA's final populations (of every restart), ranked; when
-    they hold fewer than Ng distinct gain sets, the best other distinct gain sets the IGA
-    evaluated fill the list, so that the clinician sees Ng candidates as in the paper.
+    The finalists are the complete GA's final populations (of every restart), ranked, kept
+    only where they are choices of their own (:func:`distinct_finalists`); the best other
+    gain sets the IGA evaluated fill the list, so that the clinician sees Ng distinct
+    candidates as in the paper.
     """
     gens = _Generations(progress)
     seen_g: list[FloatArray] = []
@@ -771,15 +796,35 @@ def run_iga(evaluate: Evaluate, box: GainBox, settings: IgaSettings, rng: np.ran
         pop, c = complete_ga(recorded, pop, c, box, settings, rng, gens)
         final_g.append(pop)
         final_c.append(c)
-    genes, costs = unique_rows(np.vstack(final_g), np.concatenate(final_c), box)
-    others_g, others_c = unique_rows(np.vstack(seen_g), np.concatenate(seen_c), box)
-    for g, c in zip(others_g, others_c, strict=True):
-        if genes.shape[0] >= settings.generations:
-            break
-        if not is_duplicate(g, genes, box):
-            genes, costs = np.vstack((genes, g)), np.append(costs, c)
-    order = np.argsort(costs, kind="stable")[:settings.generations]
-    return genes[order], costs[order]
+    return distinct_finalists(unique_rows(np.vstack(final_g), np.concatenate(final_c), box),
+                              unique_rows(np.vstack(seen_g), np.concatenate(seen_c), box),
+                              settings.generations, box)
+
+
+def distinct_finalists(finalists: tuple[FloatArray, FloatArray],
+                       evaluated: tuple[FloatArray, FloatArray], n: int,
+                       box: GainBox) -> tuple[FloatArray, FloatArray]:
+    """Up to ``n`` candidates, best cost first, each a choice of its own (:func:`is_separate`).
+
+    The GA's final populations converge, so most finalists are near-copies of the best: the
+    finalists are taken best first, skipping any too close to one already kept, then the other
+    gain sets the IGA evaluated fill the list the same way; only when the box holds too few
+    separate ones (a tiny box) do plain non-duplicates make up the ``n``.
+    """
+    kept_g: list[FloatArray] = []
+    kept_c: list[float] = []
+    pools = (finalists, evaluated)
+    for accept in (lambda g: is_separate(g, kept_g),
+                   lambda g: not is_duplicate(g, np.asarray(kept_g).reshape(-1, 4), box)):
+        for genes, costs in pools:
+            for i in np.argsort(costs, kind="stable"):
+                if len(kept_g) >= n:
+                    break
+                if accept(genes[i]):
+                    kept_g.append(genes[i])
+                    kept_c.append(float(costs[i]))
+    order = np.argsort(np.asarray(kept_c), kind="stable")
+    return np.asarray(kept_g)[order], np.asarray(kept_c)[order]
 
 
 def tune_iga(

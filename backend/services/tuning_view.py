@@ -9,7 +9,8 @@
 - Non-tracking candidates show "does not track" instead of the tuner's penalised cost (a cost
   of 1000 + J is a ranking device, not degrees).
 - Near-duplicates are merged: candidates whose gains differ by less than
-  :data:`DUPLICATE_DISTANCE` of the paper's tuned-gain ranges on every gain are one choice;
+  :data:`nmes.tuning.CANDIDATE_SEPARATION` of the paper's tuned-gain ranges on every gain
+  are one choice (the IGA returns candidates that far apart where it can);
   at most :data:`MAX_SHOWN` distinct candidates are shown (best first).
 - Per-candidate uncertainty (``cost_std``, ``spread_deg``, ``uncertain``: the ensemble's
   disagreement) is shown where the tuner stored it.
@@ -29,12 +30,12 @@ import numpy as np
 from backend.models import ModelVersion, TuningRecord
 from backend.services.modeling import PROPOSAL_SOURCE
 from nmes.metrics import TRACKING_BAND_DEG, tec_s
-from nmes.paper import GAIN_NAMES, TUNED_GAIN_RANGES
+from nmes.paper import GAIN_NAMES
 from nmes.references import TRANSIENT_S
 from nmes.simulation import NON_TRACKING_COST
+from nmes.tuning import is_separate
 
 IN_BAND_FRACTION = 0.8
-DUPLICATE_DISTANCE = 0.03
 MAX_SHOWN = 5
 
 
@@ -67,11 +68,8 @@ def model_tracking(candidate: dict[str, Any], settings: dict[str, Any],
             "model_rmse_deg": float(np.sqrt(np.mean(err ** 2))) if err.size else None}
 
 
-def _distance(g1: dict[str, float], g2: dict[str, float]) -> float:
-    """Largest gain difference, as a fraction of the paper's range of that gain."""
-    return max(abs(float(g1[k]) - float(g2[k])) / (TUNED_GAIN_RANGES[k][1]
-                                                   - TUNED_GAIN_RANGES[k][0])
-               for k in GAIN_NAMES)
+def _as_genes(gains: dict[str, float]) -> list[float]:
+    return [float(gains[k]) for k in GAIN_NAMES]
 
 
 def candidate_views(tr: TuningRecord) -> list[dict[str, Any]]:
@@ -85,8 +83,8 @@ def candidate_views(tr: TuningRecord) -> list[dict[str, Any]]:
         if c.get("source") == PROPOSAL_SOURCE:  # shown apart (proposal_view)
             continue
         gains = c.get("gains") or {}
-        twin = next((v for v in shown if _distance(v["gains"], gains) < DUPLICATE_DISTANCE),
-                    None)
+        twin = next((v for v in shown
+                     if not is_separate(_as_genes(gains), [_as_genes(v["gains"])])), None)
         if twin is not None:
             twin["merged"] += 1
             continue

@@ -23,6 +23,7 @@ from nmes.trust import tuning_box
 from nmes.tuning import (
     DEFAULT_BOX,
     NON_TRACKING_CENTRE_WEIGHT_DEG,
+    PAPER_GAIN_WIDTH,
     PRESETS,
     PW_VARIATION_WEIGHT_DEG,
     SPEC_BOX,
@@ -32,13 +33,17 @@ from nmes.tuning import (
     centre_distance,
     complete_ga,
     crossover,
+    distinct_finalists,
     fast_ga,
+    gain_separation,
     is_duplicate,
+    is_separate,
     mutate,
     pw_variation_per_s,
     real_initial_population,
     replace_two_worst,
     run_iga,
+    trust_region,
     tune_cmaes,
     tune_iga,
     tune_random,
@@ -188,6 +193,50 @@ def test_real_initial_population_is_unique_and_topped_up() -> None:
     genes, costs = real_initial_population(rip_g, rip_c, fin_g, fin_c, box, size=3)
     assert costs.tolist() == [1.0, 2.0, 3.0]
     assert not any(is_duplicate(genes[i], np.delete(genes, i, axis=0), box) for i in range(3))
+
+
+def _pairwise_separate(genes: np.ndarray) -> bool:
+    return all(is_separate(genes[i], np.delete(genes, i, axis=0)) for i in range(len(genes)))
+
+
+def test_distinct_finalists_skip_near_copies_of_the_best() -> None:
+    box = DEFAULT_BOX
+    best = np.array([2.0, 3.0, 30.0, 3.0])
+    # the GA converged: five finalists within 1 % of the paper's ranges of the best
+    fin_g = best + np.outer(0.002 * np.arange(6), PAPER_GAIN_WIDTH)
+    fin_c = np.linspace(1.0, 1.5, 6)
+    ev_g = best + np.array([[0.5, 0, 0, 0], [0.05, 0, 0, 0], [0, 1, 0, 0], [0, 0, 5, 0],
+                            [0, 0, 0, 1]])
+    ev_c = np.array([3.0, 1.1, 4.0, 5.0, 6.0])
+    genes, costs = distinct_finalists((fin_g, fin_c), (ev_g, ev_c), 4, box)
+    np.testing.assert_array_equal(genes[0], best)  # the best is always the first
+    assert costs.tolist() == [1.0, 3.0, 4.0, 5.0]  # near-copies (1.1-1.5) were skipped
+    assert _pairwise_separate(genes)
+    assert gain_separation(genes[0], genes[1:]).min() >= 0.03
+
+
+def test_distinct_finalists_fill_a_tiny_box_with_non_duplicates() -> None:
+    box = trust_region([(2.0, 3.0, 30.0, 3.0)], radius=0.001)
+    g = box.lo + np.outer(np.linspace(0, 1, 5), box.width)  # all within 0.1 % of a gain range
+    genes, costs = distinct_finalists((g, np.arange(5.0)), (g[:0], np.empty(0)), 4, box)
+    assert costs.tolist() == [0.0, 1.0, 2.0, 3.0]
+    assert not any(is_duplicate(genes[i], np.delete(genes, i, axis=0), box) for i in range(4))
+
+
+@pytest.mark.parametrize("preset", ["first-session", "later-session"])
+def test_iga_candidates_are_choices_of_their_own_in_a_trust_region(preset: str) -> None:
+    box = trust_region([(2.0, 3.0, 30.0, 3.0)])
+    s = PRESETS[preset]
+    for seed in range(5):
+        _calls, evaluate = sphere(box, box.lo + 0.4 * box.width)
+        genes, costs = run_iga(evaluate, box, s, np.random.default_rng(seed))
+        assert len(genes) == s.generations and np.all(np.diff(costs) >= 0)
+        # what the tuning page shows: the best, then each next one that is a choice of its own
+        shown = [genes[0]]
+        for g in genes[1:]:
+            if is_separate(g, shown):
+                shown.append(g)
+        assert len(shown) >= min(s.generations, 5), seed
 
 
 def test_complete_ga_never_worsens_the_population() -> None:
