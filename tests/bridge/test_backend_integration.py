@@ -54,7 +54,8 @@ class BridgeThread:
         # own threads share its GIL as a bridge's helpers do); nothing changes without root
         set_process_realtime()
         try:
-            deadline = time.monotonic() + 20.0
+            # a loaded backend can take long to hand the run out: the claim is retried
+            deadline = time.monotonic() + 60.0
             while self.outcome is None and time.monotonic() < deadline:
                 self.outcome = self.bridge.claim_and_run(2.0)
         finally:
@@ -69,10 +70,18 @@ class BridgeThread:
         return self.bridge.close()
 
 
-def wait_for_samples(backend: LiveBackend, run_id: int, n: int, timeout_s: float = 60) -> None:
+def wait_for_samples(backend: LiveBackend, run_id: int, n: int,
+                     bt: BridgeThread | None = None, timeout_s: float = 90) -> None:
+    """Until the backend holds ``n`` samples of the run; with ``bt``, fails at once saying
+    why when its bridge ended first (it never claimed the run, or stopped it earlier)."""
     deadline = time.monotonic() + timeout_s
-    while backend.samples_t_s(run_id).size < n:
-        assert time.monotonic() < deadline, f"fewer than {n} samples arrived"
+    while (held := backend.samples_t_s(run_id).size) < n:
+        if bt is not None and not bt.thread.is_alive():
+            end = bt.outcome
+            assert end is not None, "the bridge never claimed the planned run"
+            assert end.n_samples >= n, (f"the bridge ended the run at {end.stop_t_s} s "
+                                        f"({end.stop_cause}, {end.n_samples} samples)")
+        assert time.monotonic() < deadline, f"fewer than {n} samples arrived ({held})"
         time.sleep(0.05)
 
 
@@ -103,7 +112,7 @@ def test_backend_crash_mid_run_every_sample_stored_once(backend: LiveBackend,
     run_id = backend.plan_controlled(8.0)
     bt = BridgeThread(backend, tmp_path, link_lost_s=30.0)
     try:
-        wait_for_samples(backend, run_id, 400)
+        wait_for_samples(backend, run_id, 400, bt)
         backend.kill()  # mid-run: uploads and the command poll fail for a while
         time.sleep(1.5)
         backend.start()
@@ -160,7 +169,7 @@ def test_link_lost_stops_stimulation_and_keeps_the_data(backend: LiveBackend,
     # long enough that a slow answer of a loaded backend is not a lost link
     bt = BridgeThread(backend, tmp_path, link_lost_s=3.0)
     try:
-        wait_for_samples(backend, run_id, 400)
+        wait_for_samples(backend, run_id, 400, bt)
         backend.kill()
         outcome = bt.join()
         assert outcome.stop_cause == "link_lost" and outcome.stop_t_s is not None
@@ -178,7 +187,7 @@ def test_browser_stop_reaches_the_bridge(backend: LiveBackend, tmp_path: Path) -
     run_id = backend.plan_controlled(30.0)
     bt = BridgeThread(backend, tmp_path, link_lost_s=3.0)
     try:
-        wait_for_samples(backend, run_id, 400)
+        wait_for_samples(backend, run_id, 400, bt)
         signal = bt.bridge.current_signal
         assert signal is not None
         pressed = time.monotonic()
