@@ -175,6 +175,34 @@ def suggest_rho(points: Sequence[dict[str, Any]], run_list: Sequence[Run],
             "rho_max_us": _crossing(ordered, theta_max_deg)}
 
 
+def rho_hints(points: Sequence[dict[str, Any]], suggestion: dict[str, float | None],
+              theta_min_deg: float, theta_max_deg: float) -> list[str]:
+    """What to run next when the complete steps do not bracket an angle yet: one sentence per
+    missing suggestion (rho_min, rho_max), naming the step that shows why."""
+    done = sorted((p["pw_us"], p["angle_deg"]) for p in points
+                  if p["complete"] and p["angle_deg"] is not None)
+    if not done:
+        return []
+    (pw_lo, a_lo), (pw_hi, a_hi) = done[0], done[-1]
+    hints = []
+    for key, name, theta in (("rho_min_us", "rho_min", theta_min_deg),
+                             ("rho_max_us", "rho_max", theta_max_deg)):
+        if suggestion.get(key) is not None:
+            continue
+        if a_lo >= theta:
+            hints.append(f"Every complete step already reached {theta:.0f} deg (the lowest, "
+                         f"{pw_lo:.0f} µs, gave {a_lo:.1f} deg): run a step at a lower PW to "
+                         f"find {name}.")
+        elif a_hi < theta:
+            hints.append(f"No complete step reached {theta:.0f} deg yet (the highest, "
+                         f"{pw_hi:.0f} µs, gave {a_hi:.1f} deg): run a step at a higher PW to "
+                         f"find {name}.")
+        else:
+            hints.append(f"The angles do not rise steadily with the PW around {theta:.0f} deg: "
+                         f"repeat a step there to find {name}.")
+    return hints
+
+
 def _crossing(ordered: Sequence[tuple[float, float]], theta_deg: float) -> float | None:
     for (p0, a0), (p1, a1) in itertools.pairwise(ordered):
         if a0 < theta_deg <= a1 and a1 > a0:
@@ -214,6 +242,7 @@ def wizard_page(db: Session, *, session: TherapySession) -> dict[str, Any]:
     active = next((r for r in run_list if r.status in RUN_ACTIVE), None)
     theta_max = STEP_DEG[patient.condition]
     points = rho_points(db, run_list)
+    suggestion = suggest_rho(points, run_list, THETA_MIN_DEG, theta_max)
     has_identification = any(r.kind == "identification" for r in run_list)
     steps = [s for s in sessions.STATES if s != "identification"
              or defaults["needs_identification"] or has_identification]
@@ -230,7 +259,8 @@ def wizard_page(db: Session, *, session: TherapySession) -> dict[str, Any]:
         "steps": steps, "step_pages": STEP_PAGES, "step_titles": STEP_TITLES,
         "theta_min_deg": THETA_MIN_DEG, "theta_max_deg": theta_max,
         "rho_points": points,
-        "rho_suggestion": suggest_rho(points, run_list, THETA_MIN_DEG, theta_max),
+        "rho_suggestion": suggestion,
+        "rho_hints": rho_hints(points, suggestion, THETA_MIN_DEG, theta_max),
         "pw_limit_us": STIMULATOR_PW_LIMIT_US, "advice_fraction": advice,
         "rho_advice": bool(session.rho_max_us
                            and session.rho_max_us >= advice * STIMULATOR_PW_LIMIT_US),

@@ -10,6 +10,7 @@ from sqlalchemy.orm import Session
 
 from backend.models import Job, Run, TherapySession
 from backend.services import modeling, runs, sessions
+from backend.services.pages import rho_hints, suggest_rho
 from tests.api.world import World
 
 
@@ -431,3 +432,20 @@ def test_without_a_safe_run_the_page_says_there_is_no_proposal(world: World,
     page = world.client("clinician").get(f"/sessions/{s.id}/tuning")
     assert 'id="bayes-none-sine"' in page.text and 'id="bayes-table-sine"' not in page.text
     assert "(2 sine runs)" in page.text and _checked(page.text, tr.id) == ["0"]
+
+
+def test_the_rho_page_says_which_pw_to_run_when_the_steps_do_not_bracket_an_angle() -> None:
+    def pts(*pairs: tuple[float, float], complete: bool = True) -> list[dict[str, object]]:
+        return [{"pw_us": pw, "angle_deg": a, "complete": complete} for pw, a in pairs]
+
+    def hints(points: list[dict[str, object]]) -> list[str]:
+        return rho_hints(points, suggest_rho(points, [], 10.0, 40.0), 10.0, 40.0)
+
+    # the lowest step already passed theta_min (issue 13: no suggestion and no hint before)
+    low, = hints(pts((160.0, 10.6), (200.0, 30.0), (240.0, 45.0)))
+    assert "lowest, 160 µs, gave 10.6 deg" in low and "lower PW to find rho_min" in low
+    high, = hints(pts((100.0, 2.0), (150.0, 12.0), (200.0, 25.0)))
+    assert "highest, 200 µs, gave 25.0 deg" in high and "higher PW to find rho_max" in high
+    assert len(hints(pts((100.0, 2.0), (120.0, 4.0)))) == 2  # neither angle reached yet
+    assert hints(pts((100.0, 2.0), (150.0, 12.0), (250.0, 45.0))) == []  # both bracketed
+    assert hints(pts((100.0, 2.0), complete=False)) == []  # an early end is no evidence
