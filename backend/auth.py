@@ -18,7 +18,7 @@ from enum import StrEnum
 from typing import Annotated, Any
 
 from fastapi import Depends, Request
-from sqlalchemy import select
+from sqlalchemy import bindparam, select
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
@@ -98,11 +98,15 @@ def client_ip(request: Request) -> str:
     return real_client_address(peer, request.headers.getlist("x-forwarded-for"), proxies)
 
 
+_DEVICE_BY_TOKEN = select(Device).where(Device.token_hash == bindparam("token_hash"))
+"""Built once (every device request runs it): its SQL and cache key are computed once."""
+
+
 def _device_from_bearer(db: Session, header: str) -> Device:
     scheme, _, token = header.partition(" ")
     if scheme.lower() != "bearer" or not token.strip():
         raise UnauthenticatedError("Authorization header must be 'Bearer <device token>'")
-    device = db.scalar(select(Device).where(Device.token_hash == token_digest(token.strip())))
+    device = db.scalar(_DEVICE_BY_TOKEN, {"token_hash": token_digest(token.strip())})
     if device is None or device.revoked_at is not None:
         raise UnauthenticatedError("unknown or revoked device token")
     return device

@@ -31,7 +31,8 @@ async def get_db(request: Request) -> AsyncIterator[Session]:
     Opening a session does no I/O (it connects at its first statement), so it is made on the
     event loop; its end runs in a thread of its own (not waiting for the thread pool, which
     could wait for this very connection; shielded from cancellation, so the connection always
-    goes back to the pool).
+    goes back to the pool). A session that is in no transaction then is closed on the event
+    loop.
     """
     db = request.app.state.sessionmaker()
     try:
@@ -40,6 +41,11 @@ async def get_db(request: Request) -> AsyncIterator[Session]:
         with anyio.CancelScope(shield=True):
             await anyio.to_thread.run_sync(_end, db, False, limiter=anyio.CapacityLimiter(1))
         raise
+    if not db.in_transaction():
+        # the route committed itself (or never touched the database): the session holds no
+        # connection, so closing it does no I/O and needs no thread
+        db.close()
+        return
     with anyio.CancelScope(shield=True):
         await anyio.to_thread.run_sync(_end, db, True, limiter=anyio.CapacityLimiter(1))
 

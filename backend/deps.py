@@ -10,11 +10,20 @@ import datetime as dt
 from dataclasses import dataclass
 from typing import Annotated
 
-from fastapi import Depends, Query
+from fastapi import Depends, Query, Request
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from backend import audit
-from backend.auth import DevicePrincipal, Perm, Principal, UserPrincipal, authorize
+from backend.auth import (
+    DevicePrincipal,
+    Perm,
+    Principal,
+    UserPrincipal,
+    authorize,
+    authorize_audited,
+    get_principal,
+)
 from backend.dbdeps import DbSession
 from backend.errors import ForbiddenError, InvalidError
 from backend.models import Job, ModelVersion, Patient, Run, TherapySession, TuningRecord
@@ -76,6 +85,35 @@ def load_device_run(run_id: PathId, principal: DevicePrincipal, db: DbSession) -
     return run
 
 
+@dataclass(frozen=True)
+class DeviceRunCall:
+    """The calling device and the run of the path, checked as :data:`DevicePrincipal` and
+    :data:`DeviceRunDep` check them; of the run only what is needed before its lock."""
+
+    principal: Principal
+    run_id: int
+    pw_upper_us: float
+
+
+def _device_run_call(request: Request, db: Session, run_id: int) -> DeviceRunCall:
+    principal = get_principal(request, db)
+    authorize_audited(db, request, principal, Perm.DEVICE)
+    device_id, pw_upper_us = runs.device_scope(db, run_id=run_id)
+    authorize(principal, Perm.DEVICE, device_id=device_id, what=f"run {run_id}")
+    return DeviceRunCall(principal, run_id, pw_upper_us)
+
+
+async def load_device_run_call(run_id: PathId, request: Request, db: DbSession) -> DeviceRunCall:
+    """The caller (:func:`backend.auth.get_principal`), its role check (``require(DEVICE)``)
+    and the run's device (as :func:`load_device_run`), in that order, in one thread hop.
+
+    For the hottest route (the chunk PUT, 2 a second per device): each sync dependency is a
+    hop to the thread pool and back, and an ORM read of the whole run (read again under its
+    lock anyway) cost the API worker more CPU than the checks themselves.
+    """
+    return await run_in_threadpool(_device_run_call, request, db, run_id)
+
+
 def load_model(model_id: PathId, principal: UserPrincipal, db: DbSession) -> ModelVersion:
     """The model version of the path, if the user may see its patient."""
     mv = modeling.get_model_version(db, model_id=model_id)
@@ -104,6 +142,7 @@ PatientDep = Annotated[Patient, Depends(load_patient)]
 TherapySessionDep = Annotated[TherapySession, Depends(load_session)]
 RunDep = Annotated[Run, Depends(load_run)]
 DeviceRunDep = Annotated[Run, Depends(load_device_run)]
+DeviceRunCallDep = Annotated[DeviceRunCall, Depends(load_device_run_call)]
 ModelDep = Annotated[ModelVersion, Depends(load_model)]
 TuningDep = Annotated[TuningRecord, Depends(load_tuning)]
 JobDep = Annotated[Job, Depends(load_job)]

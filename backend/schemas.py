@@ -498,8 +498,10 @@ class StartedIn(BaseModel):
     started_at: dt.datetime | None = None
 
 
-# strict: a JSON number only (integers too), never a string or a boolean coerced into a sample
-Sample = Annotated[float, NUMBER, Field(strict=True, allow_inf_nan=False)]
+# strict: a JSON number only (integers too), never a string, a boolean or null coerced into a
+# sample. pydantic's strict float refuses those itself, in its compiled core; a NUMBER validator
+# here would be a Python call per sample (400 a 100-sample chunk)
+Sample = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 ChunkColumn = Annotated[list[Sample], Field(min_length=1, max_length=MAX_CHUNK_SAMPLES)]
 
 

@@ -21,6 +21,7 @@ TARGETS: dict[str, str] = {
     "bridge": "nmes_cli.bench_bridge:run",
     "workers": "nmes_cli.bench_workers:run",
     "api": "nmes_cli.bench_api:run",
+    "api-put": "nmes_cli.bench_put:run",
     "ui-history": "nmes_cli.bench_ui:run",
     "identification": "nmes_cli.identify_cmd:bench",
 }
@@ -32,6 +33,8 @@ TARGET_HELP: dict[str, str] = {
     "workers": "Celery workers: jobs end to end",
     "api": "the backend on PostgreSQL through HTTP: ingest, read-back, stop latency; with "
            "--devices N, N simulated real-time devices (PostgreSQL + Redis, 2 API processes)",
+    "api-put": "API-worker CPU per 100-sample chunk PUT (one uvicorn process, PostgreSQL + "
+               "Redis); with --baseline-tree PATH another checkout beside this one",
     "ui-history": "the history pages",
     "identification": "training times of both configurations",
 }
@@ -50,6 +53,14 @@ TARGET_OPTIONS: dict[str, list[tuple[str, dict[str, Any]]]] = {
                     "help": "with --devices: send each device's chunks as fast as the server "
                             "answers instead of in real time"}),
         ("--workers", {"type": int, "default": 2, "help": "API processes (uvicorn workers)"}),
+    ],
+    "api-put": [
+        ("--puts", {"type": int, "default": 100, "help": "sequential PUTs per round"}),
+        ("--devices", {"type": int, "default": 20, "metavar": "N",
+                       "help": "runs (each its own device token) the PUTs go round robin to"}),
+        ("--baseline-tree", {"default": "", "metavar": "PATH",
+                             "help": "another source tree (e.g. a checkout of main), measured "
+                                     "in alternating rounds beside this one"}),
     ],
 }
 

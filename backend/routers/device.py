@@ -17,7 +17,7 @@ from backend import metrics as prom
 from backend.admission import release_slot
 from backend.auth import DevicePrincipal
 from backend.dbdeps import DbSession
-from backend.deps import DeviceRunDep, audit_access
+from backend.deps import DeviceRunCall, DeviceRunCallDep, DeviceRunDep, audit_access
 from backend.errors import ThrottledError
 from backend.live import status_event
 from backend.models import Run, TherapySession, utcnow
@@ -150,28 +150,43 @@ def started(body: StartedIn, run: DeviceRunDep, principal: DevicePrincipal, db: 
 @router.put("/runs/{run_id}/chunks/{seq}", response_model=ChunkOut, status_code=201,
             responses={200: {"model": ChunkOut, "description": "identical duplicate"},
                        413: {"model": Message}, **ERRORS})
-def put_chunk(body: ChunkIn, run: DeviceRunDep, principal: DevicePrincipal, db: DbSession,
-              request: Request, response: Response, background: BackgroundTasks,
-              seq: Annotated[int, Path(ge=0, lt=store.MAX_CHUNKS)]) -> ChunkOut:
-    """Store chunk ``seq`` (201), or acknowledge an identical retry (200)."""
+async def put_chunk(body: ChunkIn, call: DeviceRunCallDep, db: DbSession, request: Request,
+                    response: Response, background: BackgroundTasks,
+                    seq: Annotated[int, Path(ge=0, lt=store.MAX_CHUNKS)]) -> ChunkOut:
+    """Store chunk ``seq`` (201), or acknowledge an identical retry (200).
+
+    Two thread hops in all (the caller and run, then this): the store and the commit run in
+    one, so the session's end has nothing left to do in a thread of its own.
+    """
     columns: dict[str, list[float]] = {"t_s": body.t_s, "ref_deg": body.ref_deg,
                                        "angle_deg": body.angle_deg, "pw_us": body.pw_us,
                                        **body.extra}
-    with prom.CHUNK_SECONDS.time():
-        stored, chunk = runs.ingest_chunk(db, run=run, seq=seq, columns=columns)
-    if stored:
-        prom.SAMPLES_INGESTED.inc(chunk.n_samples)
-    flows.run_finalized(db, run=run)
+    stored, chunk, run = await run_in_threadpool(_store_chunk, db, call, seq, columns)
     if not stored:
         response.status_code = 200
     else:
-        audit_access(db, principal, "create", "samples", run.id, run.patient_id, seq=seq,
-                     n=chunk.n_samples)
         background.add_task(request.app.state.live.publish, run.id,
                             {"type": "chunk", "seq": seq, **columns})
         if run.status in runs.TERMINAL:
             background.add_task(request.app.state.live.publish, run.id, status_event(run))
     return ChunkOut(run_id=run.id, seq=seq, n_samples=chunk.n_samples, stored=stored)
+
+
+def _store_chunk(db: DbSession, call: DeviceRunCall, seq: int,
+                 columns: dict[str, list[float]]) -> tuple[bool, store.PackedChunk, Run]:
+    """Ingest, audit and commit one chunk (in the thread pool); the run as committed."""
+    with prom.CHUNK_SECONDS.time():
+        stored, chunk, run = runs.ingest_chunk_of(db, run_id=call.run_id,
+                                                  pw_upper_us=call.pw_upper_us, seq=seq,
+                                                  columns=columns)
+    if stored:
+        prom.SAMPLES_INGESTED.inc(chunk.n_samples)
+    flows.run_finalized(db, run=run)
+    if stored:
+        audit_access(db, call.principal, "create", "samples", run.id, run.patient_id, seq=seq,
+                     n=chunk.n_samples)
+    db.commit()  # before the answer, as the session's end would (objects stay loaded)
+    return stored, chunk, run
 
 
 @router.post("/runs/{run_id}/finish", response_model=FinishOut, responses=ERRORS)

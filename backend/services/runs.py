@@ -12,7 +12,7 @@ import random
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from sqlalchemy import Row, func, select, union_all, update
+from sqlalchemy import BindParameter, Row, bindparam, func, select, union_all, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -333,14 +333,45 @@ def ingest_chunk(
     existing number or a chunk the run does not take, 422 for invalid content; nothing is
     stored then. The checks against stored chunks are made under the run's lock.
     """
+    stored, chunk, _ = ingest_chunk_of(db, run_id=run.id, pw_upper_us=run.pw_upper_us, seq=seq,
+                                       columns=columns)
+    return stored, chunk
+
+
+_RUN_SCOPE = select(Run.device_id, Run.pw_upper_us).where(Run.id == bindparam("run_id"))
+"""What the chunk PUT needs of a run before its lock: built once (its SQL is cached)."""
+
+
+def device_scope(db: Session, *, run_id: int) -> tuple[int | None, float]:
+    """A run's ``(device_id, pw_upper_us)`` (two columns, no ORM object), or 404.
+
+    Enough to authorise a chunk and validate its samples before the run is locked; the
+    chunk's other checks are made on the run re-read under its lock (:func:`lock_run`).
+    """
+    row = db.execute(_RUN_SCOPE, {"run_id": run_id}).first()
+    if row is None:
+        raise NotFoundError(f"run {run_id} does not exist")
+    return row.device_id, row.pw_upper_us
+
+
+def ingest_chunk_of(
+    db: Session, *, run_id: int, pw_upper_us: float, seq: int,
+    columns: Mapping[str, Sequence[float]],
+) -> tuple[bool, store.PackedChunk, Run]:
+    """:func:`ingest_chunk` of the run ``run_id`` (PW bounds ``[0, pw_upper_us]`` us), which is
+    read only under its lock; returns (stored, chunk, run as locked and updated).
+
+    The samples are validated before the lock is taken (no lock is held while they are
+    checked); ``pw_upper_us`` is a planned bound, not changed once the run is planned.
+    """
     if not 0 <= seq < store.MAX_CHUNKS:
         raise InvalidError(f"chunk numbers run from 0 to {store.MAX_CHUNKS - 1}, got {seq}")
-    arrays = store.validate_columns(columns, pw_upper_us=run.pw_upper_us)
+    arrays = store.validate_columns(columns, pw_upper_us=pw_upper_us)
     chunk = store.pack(arrays)
-    run = lock_run(db, run_id=run.id)
+    run = lock_run(db, run_id=run_id)
     existing, before, after = _stored_around(db, run.id, seq)
     if existing is not None:  # a blind retry is acknowledged in any state, even after the end
-        return _duplicate(run, seq, existing, chunk), chunk
+        return _duplicate(run, seq, existing, chunk), chunk, run
     _check_takes_chunk(run, seq)
     if run.columns is not None and run.columns != chunk.columns:
         raise InvalidError(f"columns {chunk.columns} differ from the run's first chunk "
@@ -362,7 +393,7 @@ def ingest_chunk(
         maybe_finalize(db, run=run)
     elif run.status == "stopped":  # a late chunk of a run the server ended
         _refresh_metrics(db, run)
-    return True, chunk
+    return True, chunk, run
 
 
 def _check_takes_chunk(run: Run, seq: int) -> None:
@@ -387,17 +418,25 @@ def _duplicate(run: Run, seq: int, existing: Row[Any], chunk: store.PackedChunk)
     return False
 
 
+def _stored_around_statement() -> Any:
+    cols = (RunChunk.seq, RunChunk.t0_s, RunChunk.t1_s, RunChunk.digest)
+    of_run = RunChunk.run_id == bindparam("run_id")
+    seq: BindParameter[int] = bindparam("seq")
+    same = select(*cols).where(of_run, RunChunk.seq == seq)
+    below = select(*cols).where(of_run, RunChunk.seq < seq).order_by(RunChunk.seq.desc()).limit(1)
+    above = select(*cols).where(of_run, RunChunk.seq > seq).order_by(RunChunk.seq).limit(1)
+    return union_all(same, select(below.subquery()), select(above.subquery()))
+
+
+_STORED_AROUND = _stored_around_statement()
+"""Built once: building the union per chunk cost more CPU than running it."""
+
+
 def _stored_around(db: Session, run_id: int, seq: int
                    ) -> tuple[Row[Any] | None, Row[Any] | None, Row[Any] | None]:
     """The stored chunk ``seq`` of a run and its nearest stored neighbours below and above
     (``seq``, ``t0_s``, ``t1_s``, ``digest``; None where there is none), in one query."""
-    cols = (RunChunk.seq, RunChunk.t0_s, RunChunk.t1_s, RunChunk.digest)
-    of_run = RunChunk.run_id == run_id
-    same = select(*cols).where(of_run, RunChunk.seq == seq)
-    below = select(*cols).where(of_run, RunChunk.seq < seq).order_by(RunChunk.seq.desc()).limit(1)
-    above = select(*cols).where(of_run, RunChunk.seq > seq).order_by(RunChunk.seq).limit(1)
-    rows = db.execute(union_all(same, select(below.subquery()),
-                                select(above.subquery()))).all()
+    rows = db.execute(_STORED_AROUND, {"run_id": run_id, "seq": seq}).all()
     by_side = {(row.seq > seq) - (row.seq < seq): row for row in rows}
     return by_side.get(0), by_side.get(-1), by_side.get(1)
 
