@@ -22,9 +22,9 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
-from sqlalchemy import insert, select, update
+from sqlalchemy import Table, bindparam, insert, select, update
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session, sessionmaker
@@ -118,20 +118,25 @@ def _content(row: dict[str, Any]) -> dict[str, Any]:
     return content
 
 
-_LOCK_HEAD = (update(AuditHead).where(AuditHead.id == 1).values(last_id=AuditHead.last_id)
-              .returning(AuditHead.last_id, AuditHead.last_hash)
-              .execution_options(synchronize_session=False))
+_ENTRIES, _HEAD = cast(Table, AuditEntry.__table__), cast(Table, AuditHead.__table__)
+# Core statements on the tables, built once, run on the session's connection: the ORM's bulk
+# insert and update paths cost more CPU than the three statements themselves, once a request
+_LOCK_HEAD = (update(_HEAD).where(_HEAD.c.id == 1).values(last_id=_HEAD.c.last_id)
+              .returning(_HEAD.c.last_id, _HEAD.c.last_hash))
 """Lock the head row and read it, in one statement (a no-op UPDATE ... RETURNING)."""
+_INSERT_ENTRIES = insert(_ENTRIES)
+_SET_HEAD = (update(_HEAD).where(_HEAD.c.id == 1)
+             .values(last_id=bindparam("new_last_id"), last_hash=bindparam("new_last_hash")))
 
 
 def _lock_head(db: Session) -> tuple[int, str]:
-    head = db.execute(_LOCK_HEAD).first()
+    head = db.connection().execute(_LOCK_HEAD).first()
     if head is None:
         # the migration creates the head; this covers a database emptied by hand (tests)
         dialect = db.get_bind().dialect.name
         ins = (pg_insert if dialect == "postgresql" else sqlite_insert)(AuditHead)
         db.execute(ins.values(id=1, last_id=0, last_hash=GENESIS_HASH).on_conflict_do_nothing())
-        head = db.execute(_LOCK_HEAD).one()
+        head = db.connection().execute(_LOCK_HEAD).one()
     return int(head.last_id), str(head.last_hash)
 
 
@@ -149,9 +154,12 @@ def flush_pending(db: Session) -> None:
         last_hash = entry_hash(key, last_hash, _content(row))
         row["hash"] = last_hash
         rows.append(row)
-    db.execute(insert(AuditEntry), rows)
-    db.execute(update(AuditHead).where(AuditHead.id == 1)
-               .values(last_id=last_id, last_hash=last_hash))
+    conn = db.connection()
+    conn.execute(_INSERT_ENTRIES, rows)
+    conn.execute(_SET_HEAD, {"new_last_id": last_id, "new_last_hash": last_hash})
+    loaded = db.identity_map.get(db.identity_key(AuditHead, 1))
+    if loaded is not None:  # the session read the head before (verify_chain): not stale
+        db.expire(loaded)
     db.info[_COMMITTED] = (last_id, last_hash)
 
 

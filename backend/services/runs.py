@@ -10,9 +10,19 @@ from __future__ import annotations
 
 import random
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, cast
 
-from sqlalchemy import BindParameter, Row, bindparam, func, select, union_all, update
+from sqlalchemy import (
+    BindParameter,
+    Row,
+    Table,
+    bindparam,
+    func,
+    insert,
+    select,
+    union_all,
+    update,
+)
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -338,6 +348,7 @@ def ingest_chunk(
     return stored, chunk
 
 
+_INSERT_CHUNK = insert(cast(Table, RunChunk.__table__))
 _RUN_SCOPE = select(Run.device_id, Run.pw_upper_us).where(Run.id == bindparam("run_id"))
 """What the chunk PUT needs of a run before its lock: built once (its SQL is cached)."""
 
@@ -380,8 +391,11 @@ def ingest_chunk_of(
         raise InvalidError(f"t_s reaches {chunk.t1_s:g} s, beyond the run's planned duration "
                            f"{run.duration_s:g} s")
     _check_time_order(seq, chunk, before, after)
-    db.add(RunChunk(run_id=run.id, seq=seq, n_samples=chunk.n_samples, t0_s=chunk.t0_s,
-                    t1_s=chunk.t1_s, data=chunk.data, digest=chunk.digest, created_at=utcnow()))
+    # a Core INSERT on the session's connection: the unit of work's insert of a new object
+    # cost more CPU than the statement (the chunk is not read back in this session)
+    db.connection().execute(_INSERT_CHUNK, {
+        "run_id": run.id, "seq": seq, "n_samples": chunk.n_samples, "t0_s": chunk.t0_s,
+        "t1_s": chunk.t1_s, "data": chunk.data, "digest": chunk.digest, "created_at": utcnow()})
     run.n_chunks += 1
     run.n_samples += chunk.n_samples
     if run.columns is None:
