@@ -198,7 +198,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.live, app.state.notifier = hub, hub.notifier
     app.state.open_polls = {}  # device id -> long polls open in this process
     app.state.poll_reads = PollReads()
-    for module in (health, auth, admin, patients, sessions_router, runs, modeling, device,
+    # routes are matched in this order, one by one: the device API (2 chunk PUTs a second per
+    # device) right after the health checks; no other router has a path under /api/v1/device
+    for module in (health, device, auth, admin, patients, sessions_router, runs, modeling,
                    exchange, ui):
         app.include_router(module.router)
     ui.mount_static(app)

@@ -145,6 +145,48 @@ def test_invalid_chunks_are_rejected_whole(world: World, db: Session, mutate: An
     assert stored_chunks(db, rid) == 0
 
 
+@pytest.mark.parametrize("column", ["t_s", "ref_deg", "angle_deg", "pw_us", "u_us"])
+def test_samples_are_json_numbers_only_each_refusal_names_column_and_index(
+        world: World, db: Session, column: str) -> None:
+    # the samples' type check is pydantic's strict float (no Python validator per sample): a
+    # string, a boolean, null or a nested value at any index of any column is refused, never
+    # converted, and the 422 names the column and the index, as docs/device-api.md says
+    rid = claim_and_start(world)["run_id"]
+    dev = world.client("device")
+    where = f"extra.{column}.7" if column == "u_us" else f"{column}.7"
+    for bad in ("1", True, False, None, [1.0], {"v": 1.0}):
+        body = chunk_body(0.0, 20, u_us=[0.0] * 20)
+        (body["extra"] if column == "u_us" else body)[column][7] = bad
+        r = dev.put(f"/api/v1/device/runs/{rid}/chunks/0", json=body)
+        assert r.status_code == 422, (bad, r.text)
+        assert where in r.text and "valid number" in r.text, (bad, r.text)
+    assert stored_chunks(db, rid) == 0
+    ok = chunk_body(0.0, 20, u_us=[0.0] * 20)
+    if column == "t_s":
+        ok["t_s"][0] = 0  # integers are numbers too
+    else:
+        (ok["extra"] if column == "u_us" else ok)[column][7] = 1
+    assert dev.put(f"/api/v1/device/runs/{rid}/chunks/0", json=ok).status_code == 201
+
+
+def test_non_finite_and_beyond_float32_samples_are_refused_in_extra_columns(
+        world: World, db: Session) -> None:
+    rid = claim_and_start(world)["run_id"]
+    dev = world.client("device")
+    for bad, message in ((float("nan"), "extra.u_us.7"), (float("inf"), "extra.u_us.7"),
+                         (1e39, "u_us[7]=1e+39 is beyond float32"),
+                         (-3.5e38, "u_us[7]=-3.5e+38 is beyond float32")):
+        body = chunk_body(0.0, 20, u_us=[0.0] * 20)
+        body["extra"]["u_us"][7] = bad
+        r = dev.put(f"/api/v1/device/runs/{rid}/chunks/0", content=json.dumps(body),
+                    headers={"Content-Type": "application/json"})
+        assert r.status_code == 422 and message in r.text, (bad, r.text)
+    assert stored_chunks(db, rid) == 0
+    body = chunk_body(0.0, 20, u_us=[0.0] * 20)
+    body["extra"]["u_us"][7] = 3.4e38  # within float32's range: stored
+    assert dev.put(f"/api/v1/device/runs/{rid}/chunks/0", json=body).status_code == 201
+
+
 def test_chunk_time_must_follow_the_neighbours(world: World, db: Session) -> None:
     rid = claim_and_start(world)["run_id"]
     dev = world.client("device")
