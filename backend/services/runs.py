@@ -25,6 +25,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
+from sqlalchemy.orm.attributes import set_committed_value
 
 from backend.db import lock_for_write
 from backend.errors import ConflictError, InvalidError, NotFoundError
@@ -396,18 +397,36 @@ def ingest_chunk_of(
     db.connection().execute(_INSERT_CHUNK, {
         "run_id": run.id, "seq": seq, "n_samples": chunk.n_samples, "t0_s": chunk.t0_s,
         "t1_s": chunk.t1_s, "data": chunk.data, "digest": chunk.digest, "created_at": utcnow()})
-    run.n_chunks += 1
-    run.n_samples += chunk.n_samples
-    if run.columns is None:
-        run.columns = chunk.columns
-    if run.status in RUN_ON_DEVICE:
-        run.device_seen_at = utcnow()
-    db.flush()
+    _count_chunk(db, run, chunk)
     if run.status == "ending":
         maybe_finalize(db, run=run)
     elif run.status == "stopped":  # a late chunk of a run the server ended
         _refresh_metrics(db, run)
     return True, chunk, run
+
+
+_RUNS = cast(Table, Run.__table__)
+_COUNT_CHUNK = (update(_RUNS).where(_RUNS.c.id == bindparam("run_id")).values(
+    n_chunks=bindparam("new_n_chunks"), n_samples=bindparam("new_n_samples"),
+    columns=bindparam("new_columns", type_=_RUNS.c.columns.type),
+    device_seen_at=bindparam("new_device_seen_at", type_=_RUNS.c.device_seen_at.type)))
+
+
+def _count_chunk(db: Session, run: Run, chunk: store.PackedChunk) -> None:
+    """Count a stored chunk in its run (locked by the caller): chunks, samples, the columns of
+    a first chunk, the time the device was last heard of.
+
+    One Core UPDATE, and the loaded run set to the values written (as committed, so the session
+    does not write them again): the unit of work's flush of the one changed object cost more
+    CPU than the statement.
+    """
+    values = {"n_chunks": run.n_chunks + 1, "n_samples": run.n_samples + chunk.n_samples,
+              "columns": run.columns if run.columns is not None else chunk.columns,
+              "device_seen_at": utcnow() if run.status in RUN_ON_DEVICE else run.device_seen_at}
+    db.connection().execute(_COUNT_CHUNK, {"run_id": run.id,
+                                           **{f"new_{k}": v for k, v in values.items()}})
+    for name, value in values.items():
+        set_committed_value(run, name, value)
 
 
 def _check_takes_chunk(run: Run, seq: int) -> None:
