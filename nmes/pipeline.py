@@ -43,8 +43,15 @@ from nmes.identification.ensemble import (
     train_ensemble,
 )
 from nmes.recordings import Recording
-from nmes.trust import tuning_box
-from nmes.tuning import UNCERTAINTY_K, GainBox, IgaSettings, TuningResult, tune_iga
+from nmes.trust import best_safe_run, tuning_box
+from nmes.tuning import (
+    UNCERTAINTY_K,
+    GainBox,
+    IgaSettings,
+    TuningResult,
+    keep_incumbent,
+    tune_iga,
+)
 
 REFERENCES = ("sine", "step")
 """The references a session tunes, in the order of the paper."""
@@ -175,6 +182,7 @@ def rank_gains(model: ModelEnsemble | TrainedModel, *, reference: str, condition
                rho_min_us: float, pw_upper_us: float, preset: str | IgaSettings, seed: int,
                box: GainBox, duration_s: float | None = None,
                uncertainty_k: float = UNCERTAINTY_K,
+               evidence: Sequence[RunObservation] = (),
                progress: Callable[[int, float], None] | None = None) -> TuningResult:
     """The tuner's ranked gain candidates of one reference on ``model`` (an ensemble).
 
@@ -182,13 +190,22 @@ def rank_gains(model: ModelEnsemble | TrainedModel, *, reference: str, condition
     ``preset`` :data:`FIRST_SESSION`, :data:`LATER_SESSION` or explicit IGA settings;
     ``box`` the gain box (the method: :meth:`SessionRequest.box_of`, the trust region of
     :func:`tuning_box`); ``duration_s`` the run length (default the condition's);
-    ``uncertainty_k`` the k of the members' mean + k std. Candidates are ranked on the
-    float64 reference path, best first, each with its simulated response and uncertainty.
+    ``uncertainty_k`` the k of the members' mean + k std; ``evidence`` the patient's past
+    controlled runs of the reference (:class:`nmes.bayes.RunObservation`). Candidates are
+    ranked on the float64 reference path, best first, each with its simulated response and
+    uncertainty; the patient's best safe run (:func:`nmes.trust.best_safe_run`) stays first
+    unless the models predict a clear gain over it (:func:`nmes.tuning.keep_incumbent`).
     """
-    return tune_iga(model.narx, reference, condition, pw0_us=float(rho_min_us),
-                    pw_upper_us=float(pw_upper_us), preset=preset, seed=int(seed),
-                    duration_s=duration_s, box=box,
-                    uncertainty_k=uncertainty_k, progress=progress)
+    result = tune_iga(model.narx, reference, condition, pw0_us=float(rho_min_us),
+                      pw_upper_us=float(pw_upper_us), preset=preset, seed=int(seed),
+                      duration_s=duration_s, box=box,
+                      uncertainty_k=uncertainty_k, progress=progress)
+    incumbent = best_safe_run(evidence)
+    if incumbent is None:
+        return result
+    return keep_incumbent(result, model.narx, incumbent.gains, incumbent.rmse_deg,
+                          pw0_us=float(rho_min_us), pw_upper_us=float(pw_upper_us),
+                          duration_s=duration_s)
 
 
 @dataclass(frozen=True)
@@ -283,5 +300,6 @@ def prepare_session(request: SessionRequest, *,
                 preset=request.preset, seed=seeds.tune[ref], duration_s=request.duration_s,
                 box=request.box_of(ref),
                 uncertainty_k=request.uncertainty_k,
+                evidence=(request.evidence or {}).get(ref, ()),
                 progress=tuning_progress(ref) if tuning_progress is not None else None)
     return PreparedSession(model, training_runs(request.history), tuning, seeds)

@@ -37,12 +37,29 @@ def trust_centres(evidence: Sequence[RunObservation] = (), *,
     best one moves the region: a run that merely did not fail (an aggressive empirical set that
     oscillated within the band) is no reason to search around it.
     """
+    centres = list(TRUST_ANCHORS)
+    best = best_safe_run(evidence, safety=safety)
+    if best is not None:
+        centres.append(best.gains)
+    return centres
+
+
+def best_safe_run(evidence: Sequence[RunObservation] = (), *,
+                  safety: SafetySettings | None = None) -> RunObservation | None:
+    """The patient's safe run of lowest RMSE among ``evidence`` (one reference's runs; other
+    patients' ignored), or None: the trust region's moving centre and the incumbent the
+    tuner must beat (:func:`nmes.tuning.keep_incumbent`)."""
     rules = safety or SafetySettings()
     safe = [o for o in evidence if not o.patient and o.safe(rules)]
-    centres = list(TRUST_ANCHORS)
-    if safe:
-        centres.append(min(safe, key=lambda o: o.rmse_deg).gains)
-    return centres
+    return min(safe, key=lambda o: o.rmse_deg) if safe else None
+
+
+def stored_evidence(runs: Sequence[StoredRun], reference: str) -> list[RunObservation]:
+    """The patient's own stored runs of ``reference`` that are evidence about their gains
+    (:func:`nmes.bayes.platform.run_evidence`: complete runs, and runs stopped for a cause the
+    gains explain), as the pipeline takes them (:class:`nmes.pipeline.SessionRequest`)."""
+    own = (run_evidence(r) for r in runs if r.reference == reference and not r.patient)
+    return [o for o in own if o is not None]
 
 
 def tuning_box(evidence: Sequence[RunObservation] = ()) -> GainBox:
@@ -55,5 +72,4 @@ def stored_runs_box(runs: Sequence[StoredRun], reference: str) -> GainBox:
     """:func:`tuning_box` of the patient's own stored runs of ``reference`` that are evidence
     about their gains (:func:`nmes.bayes.platform.run_evidence`: complete runs, and runs
     stopped for a cause the gains explain); what the clinic's tuning job searches in."""
-    own = (run_evidence(r) for r in runs if r.reference == reference and not r.patient)
-    return tuning_box([o for o in own if o is not None])
+    return tuning_box(stored_evidence(runs, reference))

@@ -32,7 +32,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -873,17 +873,16 @@ def tune_iga(
     return _finalise("iga", objective, genes, costs, seed, box, meta, start)
 
 
-def _finalise(optimizer: str, objective: Objective, genes: FloatArray, fast_costs: FloatArray,
-              seed: int, box: GainBox, settings: dict[str, Any], start: float) -> TuningResult:
-    """Re-simulate the finalists on the reference path and rank them by that cost."""
-    sim = objective.resimulate(genes)
+def _candidates(sim: EnsembleSimulation, genes: FloatArray,
+                fast_costs: FloatArray) -> list[Candidate]:
+    """One :class:`Candidate` per row of ``genes`` from its reference-path simulation ``sim``
+    (in the rows' order)."""
     cost, each = sim.cost, sim.cost_each
     angle, spread = sim.angle_deg, sim.angle_spread_deg
     rmse, rmse_tr = sim.mean_of("rmse_deg"), sim.mean_of("transient_rmse_deg")
     tv = sim.mean_of("pw_variation_per_s")
-    k = len(objective.models)
-    order = np.argsort(cost, kind="stable")
-    candidates = [
+    k = each.shape[0]
+    return [
         Candidate(gains=RiseGains(*(float(v) for v in genes[i])), cost=float(cost[i]),
                   rmse_deg=float(rmse[i]), transient_rmse_deg=float(rmse_tr[i]),
                   fast_cost=float(fast_costs[i]), t_s=sim.t_s, angle_deg=angle[i],
@@ -891,11 +890,19 @@ def _finalise(optimizer: str, objective: Objective, genes: FloatArray, fast_cost
                   cost_mean=float(np.mean(each[:, i])), cost_std=float(np.std(each[:, i])),
                   spread_deg=float(np.nanmean(spread[i])) if k > 1 else 0.0,
                   angle_spread_deg=spread[i] if k > 1 else np.empty(0), members=k)
-        for i in order
+        for i in range(genes.shape[0])
     ]
+
+
+def _finalise(optimizer: str, objective: Objective, genes: FloatArray, fast_costs: FloatArray,
+              seed: int, box: GainBox, settings: dict[str, Any], start: float) -> TuningResult:
+    """Re-simulate the finalists on the reference path and rank them by that cost."""
+    sim = objective.resimulate(genes)
+    unranked = _candidates(sim, genes, fast_costs)
+    candidates = [unranked[i] for i in np.argsort(sim.cost, kind="stable")]
     settings = {**settings, "pw_variation_weight": objective.pw_variation_weight,
-                "members": k, "uncertainty_k": objective.uncertainty_k}
-    rel = np.abs(fast_costs - cost) / np.maximum(np.abs(cost), 1e-12)
+                "members": len(objective.models), "uncertainty_k": objective.uncertainty_k}
+    rel = np.abs(fast_costs - sim.cost) / np.maximum(np.abs(sim.cost), 1e-12)
     return TuningResult(
         optimizer=optimizer, reference=objective.reference, condition=objective.condition,
         seed=seed, candidates=candidates, evaluations=objective.evaluations,
@@ -903,6 +910,49 @@ def _finalise(optimizer: str, objective: Objective, genes: FloatArray, fast_cost
         elapsed_s=time.perf_counter() - start, t_s=sim.t_s, ref_deg=sim.ref_deg, box=box,
         settings=settings, fast_cost_max_rel_diff=float(np.max(rel)),
     )
+
+
+def keep_incumbent(result: TuningResult, model: NarxMlp | Sequence[NarxMlp],
+                   incumbent_gains: Sequence[float], recorded_rmse_deg: float, *,
+                   pw0_us: float, pw_upper_us: float, duration_s: float | None = None,
+                   ) -> TuningResult:
+    """The patient's best safe gains first, unless the models predict a clear gain over them.
+
+    The models rank gain sets poorly on a patient they were not designed on (docs/tuning.md),
+    so a gain set that already ran well on the patient (the incumbent: the best safe run, the
+    trust region's centre) is what the tuner must beat. The incumbent is simulated on the
+    models like the candidates; the tuner's best replaces it only when its simulated RMSE is
+    lower by more than the models' own error on the incumbent (|simulated - recorded| RMSE,
+    measured on this patient; a best within :data:`CANDIDATE_SEPARATION` of the incumbent is
+    the incumbent). Otherwise the incumbent becomes the first candidate. Either way the
+    others follow by cost (those that are choices of their own), the incumbent stays on the
+    list and the list keeps its length. ``result.settings["incumbent"]`` says what was
+    compared and which won.
+    """
+    objective = Objective(model, result.reference, result.condition, pw0_us=pw0_us,
+                          pw_upper_us=pw_upper_us, duration_s=duration_s,
+                          pw_variation_weight=float(result.settings.get(
+                              "pw_variation_weight", PW_VARIATION_WEIGHT_DEG)),
+                          box=result.box, uncertainty_k=float(result.settings.get(
+                              "uncertainty_k", UNCERTAINTY_K)))
+    genes = np.asarray([incumbent_gains], dtype=np.float64)
+    sim = objective.resimulate(genes)
+    inc = _candidates(sim, genes, sim.cost)[0]
+    best = result.best
+    margin_deg = abs(inc.rmse_deg - float(recorded_rmse_deg))
+    others = [c for c in result.candidates if is_separate(c.gains.as_tuple(), genes)]
+    tuner_wins = bool(others and others[0] is best and best.tracks
+                      and best.rmse_deg + margin_deg < inc.rmse_deg)
+    n = len(result.candidates)  # the incumbent always stays on the list, the worst goes
+    ranked = ([best, *sorted([inc, *others[1:n - 1]], key=lambda c: c.cost)] if tuner_wins
+              else [inc, *others[:n - 1]])
+    note = {"gains": dict(zip(GAIN_NAMES, map(float, genes[0]), strict=True)),
+            "recorded_rmse_deg": float(recorded_rmse_deg), "model_rmse_deg": inc.rmse_deg,
+            "tuner_best_model_rmse_deg": best.rmse_deg, "margin_deg": margin_deg,
+            "kept": not tuner_wins}
+    return replace(result, candidates=ranked,
+                   reference_evaluations=result.reference_evaluations + 1,
+                   settings={**result.settings, "incumbent": note})
 
 
 # --- baselines on the same budget ------------------------------------------------------------

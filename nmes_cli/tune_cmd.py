@@ -3,7 +3,8 @@
 With the IGA (the default) it selects exactly as the session pipeline does
 (:func:`nmes.pipeline.rank_gains`: the trust region of :mod:`nmes.trust` inside SPEC 5's box,
 the ensemble's robust cost; ``--safe-gains`` gives the patient's best safe run as the clinic's
-job does); ``--box``, ``--uncertainty-k`` and ``--pw-variation-weight`` change that for
+job does, and ``--safe-rmse`` its recorded RMSE, which makes it the incumbent the tuner must
+beat); ``--box``, ``--uncertainty-k`` and ``--pw-variation-weight`` change that for
 comparisons.
 """
 
@@ -45,6 +46,10 @@ def register(sub: Any) -> None:
                    metavar=("A1", "A2", "KS", "BETA"),
                    help="with --box trust: a gain set that already ran safely on the patient "
                         "(the clinic passes the best one of this reference); repeatable")
+    p.add_argument("--safe-rmse", type=float, action="append", default=[], metavar="DEG",
+                   help="the recorded RMSE of each --safe-gains run, in the same order: the "
+                        "best of them is the incumbent the tuner must beat, as in the clinic "
+                        "(nmes.tuning.keep_incumbent)")
     p.add_argument("--uncertainty-k", type=float, default=None, metavar="K",
                    help="k of the ensemble's robust cost mean + k std (default: the "
                         "pipeline's)")
@@ -58,6 +63,7 @@ def register(sub: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Tune and print the result as one JSON object on stdout."""
+    from nmes.bayes import RunObservation
     from nmes.identification.ensemble import load_models
     from nmes.pipeline import rank_gains
     from nmes.trust import TRUST_ANCHORS
@@ -72,10 +78,15 @@ def run(args: argparse.Namespace) -> int:
     if args.safe_gains and args.box != "trust":
         print("nmes tune: --safe-gains applies to --box trust", file=sys.stderr)
         return 2
+    if args.safe_rmse and len(args.safe_rmse) != len(args.safe_gains):
+        print("nmes tune: give one --safe-rmse per --safe-gains", file=sys.stderr)
+        return 2
     try:
         trust = trust_region([*TRUST_ANCHORS, *map(tuple, args.safe_gains)])
+        evidence = [RunObservation(tuple(g), 0, rmse, 1.0, 0.0)
+                    for g, rmse in zip(args.safe_gains, args.safe_rmse, strict=False)]
     except ValueError as exc:
-        print(f"nmes tune: --safe-gains: {exc}", file=sys.stderr)
+        print(f"nmes tune: --safe-gains / --safe-rmse: {exc}", file=sys.stderr)
         return 2
     kwargs: dict[str, Any] = {"preset": args.preset, "seed": args.seed,
                               "box": {"default": DEFAULT_BOX, "spec": SPEC_BOX,
@@ -99,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.optimizer == "iga" and "pw_variation_weight" not in kwargs:
             result = rank_gains(models, reference=args.reference, condition=args.condition,
-                                rho_min_us=args.rho_min, pw_upper_us=args.pw_upper, **kwargs)
+                                rho_min_us=args.rho_min, pw_upper_us=args.pw_upper,
+                                evidence=evidence, **kwargs)
         else:
             result = OPTIMIZERS[args.optimizer](models.narx, args.reference, args.condition,
                                                 pw0_us=args.rho_min,

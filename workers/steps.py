@@ -32,7 +32,7 @@ from nmes.bayes.platform import SessionProposal, StoredRun, session_proposal
 from nmes.identification import IdentificationConfig
 from nmes.identification.ensemble import ENSEMBLE_MEMBERS, ModelEnsemble, supports_ensemble
 from nmes.identification.training import WARM_START_EPOCHS
-from nmes.trust import stored_runs_box
+from nmes.trust import stored_evidence, stored_runs_box
 from nmes.tuning import IgaSettings, TuningResult, preset_settings
 
 T = TypeVar("T")
@@ -167,7 +167,7 @@ def _tune_step(runner: JobRunner, spec: JobSpec, reference: str, model_version_i
         ensemble, reference=reference, condition=p["condition"],
         rho_min_us=float(p["pw0_us"]), pw_upper_us=float(p["pw_upper_us"]), preset=settings,
         seed=seed, box=stored_runs_box(own, reference),
-        progress=runner.tuning_progress(reference))
+        evidence=stored_evidence(own, reference), progress=runner.tuning_progress(reference))
     candidates, stored_settings = modeling.tuning_json(result)
     proposal = _propose_step(runner, spec, reference, ensemble, result, seed, loaded)
     if proposal is not None:

@@ -232,7 +232,8 @@ def tuning_json(result: TuningResult, *, trajectory_dt_s: float = TRAJECTORY_DT_
     -------
     Every candidate's gains and costs, with its decimated simulated response where the result
     kept one (a candidate whose response was dropped has no ``response`` key), and the
-    settings with the decimated time and reference; NaN and infinities are None.
+    settings with the decimated time and reference (and, at the top, the tuner's comparison
+    with the patient's best run so far, ``incumbent``); NaN and infinities are None.
     """
     ts_s = float(result.t_s[1] - result.t_s[0])
     step = max(1, round(trajectory_dt_s / ts_s))
@@ -247,6 +248,8 @@ def tuning_json(result: TuningResult, *, trajectory_dt_s: float = TRAJECTORY_DT_
     settings.update({"t_s": _rounded(result.t_s[::step]),
                      "ref_deg": _rounded(result.ref_deg[::step]),
                      "trajectory_dt_s": step * ts_s})
+    if "incumbent" in result.settings:  # what the page says of the patient's best run so far
+        settings["incumbent"] = result.settings["incumbent"]
     return candidates, json_safe(settings)
 
 

@@ -34,6 +34,7 @@ from backend.services.run_text import stop_causes_json, stop_text
 from backend.services.tuning_view import (
     IN_BAND_FRACTION,
     candidate_views,
+    incumbent_view,
     model_warnings,
     preselected_index,
     proposal_view,
@@ -228,6 +229,7 @@ def _tuning_view(db: Session, session: TherapySession) -> list[dict[str, Any]]:
         latest[tr.reference] = tr
     return [{"id": tr.id, "reference": tr.reference, "candidates": tr.candidates,
              "shown": candidate_views(tr), "proposal": proposal_view(tr),
+             "incumbent": incumbent_view(tr),
              "preselected": preselected_index(tr), "chosen_index": tr.chosen_index,
              "settings": tr.settings,
              "model_version_id": tr.model_version_id, "created_at": tr.created_at}

@@ -91,7 +91,8 @@ def candidate_views(tr: TuningRecord) -> list[dict[str, Any]]:
         if len(shown) >= MAX_SHOWN:
             continue
         cost = c.get("cost")
-        view = {**c, "index": i, "merged": 0, **model_tracking(c, tr.settings, tr.reference)}
+        view = {**c, "index": i, "merged": 0, "incumbent": _is_incumbent(tr, gains),
+                **model_tracking(c, tr.settings, tr.reference)}
         if view["tracks"] is None:  # no stored response: the tuner's own flag
             view["tracks"] = bool(c.get("tracks", cost is not None and cost < NON_TRACKING_COST))
         view["shown_cost"] = cost if view["tracks"] and cost is not None \
@@ -103,6 +104,22 @@ def candidate_views(tr: TuningRecord) -> list[dict[str, Any]]:
         shown.append({**c, "index": tr.chosen_index, "merged": 0, "shown_cost": None,
                       **model_tracking(c, tr.settings, tr.reference)})
     return shown
+
+
+def _is_incumbent(tr: TuningRecord, gains: dict[str, float]) -> bool:
+    note = tr.settings.get("incumbent") or {}
+    inc = note.get("gains") or {}
+    return all(k in inc and k in gains for k in GAIN_NAMES) and \
+        _as_genes(inc) == _as_genes(gains)
+
+
+def incumbent_view(tr: TuningRecord) -> dict[str, Any] | None:
+    """What the tuner compared with the patient's best safe run of the reference
+    (:func:`nmes.tuning.keep_incumbent`), or None when there was none: its ``gains``,
+    ``recorded_rmse_deg``, ``model_rmse_deg``, ``margin_deg`` (the models' error on it),
+    ``tuner_best_model_rmse_deg`` and ``kept`` (it is the first candidate)."""
+    note = tr.settings.get("incumbent")
+    return dict(note) if isinstance(note, dict) and note.get("gains") else None
 
 
 def preselected_index(tr: TuningRecord) -> int:
@@ -148,7 +165,9 @@ def proposal_view(tr: TuningRecord) -> dict[str, Any] | None:
                      "response": c.get("response")})
     i_best = int(b.get("model_best_index") or 0)
     if best and i_best < len(tr.candidates):
-        rows.append({"label": "Model's best (IGA, rank #1)", "key": "model_best",
+        first_is_run = _is_incumbent(tr, tr.candidates[i_best].get("gains") or {})
+        rows.append({"label": ("Best run so far (rank #1)" if first_is_run
+                               else "Model's best (IGA, rank #1)"), "key": "model_best",
                      "index": i_best, "source": "iga",
                      **{k: best.get(k) for k in ("gains", "expected_rmse_deg",
                                                  "rmse_interval_deg", "model_rmse_deg",

@@ -101,7 +101,9 @@ def session_summary(outcome: SessionOutcome) -> Summary:
         "tuning": {ref: {"preset": t.settings.get("preset"), "evaluations": t.evaluations,
                          "best_cost": _num(t.best.cost), "elapsed_s": t.elapsed_s,
                          "candidates": [{"gains": gains_dict(c.gains), "cost": _num(c.cost)}
-                                        for c in t.candidates]}
+                                        for c in t.candidates],
+                         # the best run so far and whether it stayed first (keep_incumbent)
+                         "incumbent": t.settings.get("incumbent")}
                    for ref, t in o.tuning.items()},
         "current_only": comparison,
         "plant_oracle": (None if o.oracle is None

@@ -199,6 +199,32 @@ def test_tracking_on_the_model_is_judged_after_the_transient_with_tec(world: Wor
     assert rows[2][10].startswith("models disagree") and 'id="uncertain-sine"' in page.text
 
 
+def test_the_patients_best_run_so_far_is_marked_and_why_it_is_first_is_said(
+        world: World, db: Session) -> None:
+    s = _tuning_session(world, db)
+    best_run = {"alpha1": 1.0, "alpha2": 2.0, "ks": 30.0, "beta": 5.0}
+    model_best = {"alpha1": 2.5, "alpha2": 3.5, "ks": 35.0, "beta": 2.0}
+    for reference, kept in (("sine", True), ("step", False)):
+        first, second = (best_run, model_best) if kept else (model_best, best_run)
+        modeling.create_tuning_result(db, session=s, reference=reference, candidates=[
+            {"gains": first, "cost": 4.0, "rmse_deg": 3.5, "tracks": True},
+            {"gains": second, "cost": 3.0, "rmse_deg": 3.0, "tracks": True}],
+            settings={"incumbent": {"gains": best_run, "recorded_rmse_deg": 4.25,
+                                    "model_rmse_deg": 3.5 if kept else 9.0,
+                                    "tuner_best_model_rmse_deg": 3.0,
+                                    "margin_deg": 0.75 if kept else 4.75, "kept": kept}})
+    db.commit()
+    page = world.client("clinician").get(f"/sessions/{s.id}/tuning").text
+    sine, step = _cells(page, "sine"), _cells(page, "step")
+    assert "best run so far" in sine[0][1] and "best run so far" not in sine[1][1]
+    assert "best run so far" in step[1][1] and "best run so far" not in step[0][1]
+    note = re.search(r'id="incumbent-sine">(.*?)</p>', page, re.S)
+    assert note is not None and "4.25 deg recorded" in note.group(1)
+    assert "own error on that run (0.75 deg)" in note.group(1) and "stays first" in note.group(1)
+    note = re.search(r'id="incumbent-step">(.*?)</p>', page, re.S)
+    assert note is not None and "ranked first" in note.group(1)
+
+
 def test_a_model_worse_than_persistence_or_its_predecessor_is_flagged(world: World,
                                                                        db: Session) -> None:
     s = _tuning_session(world, db)

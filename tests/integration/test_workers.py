@@ -10,7 +10,7 @@ from backend import job_queue
 from backend.models import Job, ModelVersion, Patient, TherapySession, TuningRecord
 from backend.services import evidence, flows, jobs, modeling, sessions
 from nmes.plant import VirtualKnee
-from nmes.trust import stored_runs_box, tuning_box
+from nmes.trust import best_safe_run, stored_evidence, stored_runs_box, tuning_box
 from tests.integration import seeding
 from tests.integration.stack import Stack, count
 from workers import steps
@@ -63,13 +63,22 @@ def test_next_session_is_prepared_from_exactly_the_right_recordings(stack: Stack
             iga = [c for c in t.candidates if c.get("source") != modeling.PROPOSAL_SOURCE]
             assert t.settings["preset"] == "later-session" and len(iga) == 30
             costs = [c["cost"] for c in iga]
-            assert costs == sorted(costs)
+            # the patient's best safe run is first unless the models predicted a clear gain
+            assert costs[1:] == sorted(costs[1:])
         # each reference was tuned in the trust region its own safe runs moved (nmes.trust)
         own, _ = evidence.load_evidence(
             db, patient_id=history.patient_id, population_ids=[],
             own_ids=evidence.own_run_ids(db, patient_id=history.patient_id))
         boxes = {t.reference: t.settings["box"] for t in tunings}
         assert boxes == {ref: stored_runs_box(own, ref).to_dict() for ref in boxes}
+        for t in tunings:  # ... and their best safe run is the incumbent the tuner had to beat
+            best = best_safe_run(stored_evidence(own, t.reference))
+            if best is None:
+                assert "incumbent" not in t.settings
+                continue
+            assert tuple(t.settings["incumbent"]["gains"].values()) == best.gains
+            assert t.settings["incumbent"]["recorded_rmse_deg"] == best.rmse_deg
+        assert any("incumbent" in t.settings for t in tunings)
         assert any(b != tuning_box().to_dict() for b in boxes.values())
         # the next session gets them when it reaches tuning
         patient = db.get(Patient, history.patient_id)

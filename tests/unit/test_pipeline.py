@@ -118,8 +118,12 @@ def test_prepare_session_trains_reports_on_the_newest_samples_and_ranks_gains(
     # 12 s + 6 s at 0.02 s: the newest 15 % (135 samples) lie inside the 300 of the tuned run
     assert round(HOLDOUT_FRACTION * (600 + 300)) < 300
     assert set(prepared.tuning) == {"step"}
-    costs = [c.cost for c in prepared.tuning["step"].candidates]
-    assert costs == sorted(costs)
+    # the safe step run is the incumbent: first unless the models predict a clear gain
+    step = prepared.tuning["step"]
+    kept = step.settings["incumbent"]["kept"]
+    costs = [c.cost for c in step.candidates]
+    assert costs[1:] == sorted(costs[1:])
+    assert (step.best.gains.as_tuple() == (3.0, 4.0, 50.0, 2.0)) == kept
     # the same request gives the same model and the same gains
     again = prepare_session(request)
     assert again.best_gains() == prepared.best_gains()

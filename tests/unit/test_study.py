@@ -365,12 +365,14 @@ def test_study_tuned_gains_beat_the_empirical_ones_on_the_virtual_cohort(
     """The paper's claim on the whole virtual cohort (9 subjects, 29 sessions, fixed seed).
 
     The quick cohort (3 sessions) is too small for the bar: one SCI run decides it
-    (docs/study.md, docs/tuning.md). With the trust region (issue 17) this command gave
-    tuned / empirical 0.66 (sine) and 0.69 (step), no NC run (docs/study.md). The bar, 0.8,
-    leaves room for what another CPU's floating point does to the trained models (a different
-    model, other gains); a pipeline that lets the models' errors choose again (SPEC 5's whole
-    box gave tuned sine runs worse than the empirical ones on this cohort) fails it. The
-    ranking check is off: it does not change the runs and costs about a third of the time.
+    (docs/study.md, docs/tuning.md). With the trust region and the incumbent rule (issue 17)
+    this command gave tuned / empirical 0.52 (sine) and 0.68 (step), no NC run (docs/study.md,
+    "The incumbent"; seed 1: 0.51 and 0.71). The bars leave room for what another CPU's
+    floating point does to the trained models (a different model, other gains): step 0.8;
+    sine 0.62, which the trust region without the incumbent rule missed on both knee seeds
+    (0.66, 0.63). A pipeline that lets the models' errors choose again (SPEC 5's whole box gave
+    tuned sine runs worse than the empirical ones on this cohort) fails both. The ranking check
+    is off: it does not change the runs and costs about a third of the time.
     """
     import contextlib
     import io
@@ -385,7 +387,8 @@ def test_study_tuned_gains_beat_the_empirical_ones_on_the_virtual_cohort(
     for ref, d in doc["headline"].items():
         emp, tun = d["empirical"], d["tuned"]
         print(ref, "empirical", emp, "tuned", tun)
-        assert tun["mean_rmse_deg"] <= 0.8 * emp["mean_rmse_deg"], (ref, d)
+        bar = {"sine": 0.62, "step": 0.8}[ref]
+        assert tun["mean_rmse_deg"] <= bar * emp["mean_rmse_deg"], (ref, d)
         assert tun["nc"] <= emp["nc"], (ref, d)
 
 

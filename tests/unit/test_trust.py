@@ -8,7 +8,14 @@ import pytest
 from nmes.bayes import RunObservation
 from nmes.bayes.platform import StoredRun
 from nmes.recordings import Recording
-from nmes.trust import TRUST_ANCHORS, stored_runs_box, trust_centres, tuning_box
+from nmes.trust import (
+    TRUST_ANCHORS,
+    best_safe_run,
+    stored_evidence,
+    stored_runs_box,
+    trust_centres,
+    tuning_box,
+)
 from nmes.tuning import SPEC_BOX, TRUST_RADIUS, trust_region
 
 
@@ -66,6 +73,9 @@ def test_the_best_safe_run_moves_the_region_unsafe_and_other_patients_runs_do_no
         obs((4.7, 6.7, 77.0, 7.7), 0.5, patient="another"),   # population evidence
     ]
     assert trust_centres(evidence) == [*TRUST_ANCHORS, best]
+    incumbent = best_safe_run(evidence)  # what the tuner must beat (nmes.tuning.keep_incumbent)
+    assert incumbent is not None and incumbent.gains == best and incumbent.rmse_deg == 3.0
+    assert best_safe_run(evidence[2:]) is None and best_safe_run() is None
     box = tuning_box(evidence)
     assert box.contains(np.array([best]))[0]
     assert box.hi[0] > tuning_box().hi[0] and box.hi[2] > tuning_box().hi[2]
@@ -91,4 +101,7 @@ def test_the_clinics_stored_runs_move_the_region_as_the_studys_observations_do()
                     stop_cause="clinician"),                                    # not evidence
             _stored((4.7, 6.7, 77.0, 7.7), offset_deg=0.1, patient="p9")]      # population
     assert stored_runs_box(runs, "step") == trust_region([*TRUST_ANCHORS, best])
+    assert [o.gains for o in stored_evidence(runs, "step")] == [worse, best]
+    incumbent = best_safe_run(stored_evidence(runs, "step"))
+    assert incumbent is not None and incumbent.gains == best
     assert stored_runs_box([], "step") == tuning_box()

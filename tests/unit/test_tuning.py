@@ -38,6 +38,7 @@ from nmes.tuning import (
     gain_separation,
     is_duplicate,
     is_separate,
+    keep_incumbent,
     mutate,
     pw_variation_per_s,
     real_initial_population,
@@ -303,6 +304,36 @@ def test_tune_iga_result(model: NarxMlp) -> None:
     assert "angle_deg" not in res.to_dict()["candidates"][0]
 
 
+def test_the_patients_best_run_stays_first_unless_the_models_predict_a_clear_gain(
+        model: NarxMlp) -> None:
+    kw = {"duration_s": 10.0, **PW}
+    res = tune_iga(model, "sine", seed=3, preset=IgaSettings(
+        population=6, mutation_rate=0.3, generations=6, complete_generations=2), **kw)
+    gains = (0.8, 1.2, 20.5, 2.5)  # a modest set the tuner's best beats on this model
+    sim_rmse = keep_incumbent(res, model, gains, 0.0, **kw).settings["incumbent"][
+        "model_rmse_deg"]
+    assert res.best.rmse_deg < sim_rmse - 0.5
+    # recorded as simulated: the models were right on it, so a clear predicted gain wins
+    won = keep_incumbent(res, model, gains, sim_rmse, **kw)
+    assert won.best is res.best and not won.settings["incumbent"]["kept"]
+    assert [c.gains.as_tuple() for c in won.candidates].count(gains) == 1
+    # the run came out worse than simulated by more than the predicted gain: the models'
+    # error there exceeds the gain, so the gains that ran stay first
+    error_deg = sim_rmse - res.best.rmse_deg + 1.0
+    kept = keep_incumbent(res, model, gains, sim_rmse + error_deg, **kw)
+    note = kept.settings["incumbent"]
+    assert note["kept"] and note["margin_deg"] == pytest.approx(error_deg)
+    assert kept.best.gains.as_tuple() == gains
+    assert len(kept.candidates) == len(res.candidates)
+    assert all(is_separate(c.gains.as_tuple(), [gains]) for c in kept.candidates[1:])
+    costs = [c.cost for c in kept.candidates[1:]]
+    assert costs == sorted(costs)
+    # the tuner's best is the incumbent itself (within the separation): it stays first
+    same = keep_incumbent(res, model, res.best.gains.as_tuple(), 0.0, **kw)
+    assert same.settings["incumbent"]["kept"]
+    assert same.best.gains == res.best.gains and len(same.candidates) == len(res.candidates)
+
+
 @pytest.mark.slow
 def test_same_seed_same_result(model: NarxMlp) -> None:
     a = tune_iga(model, "sine", seed=7, duration_s=10.0, **PW)
@@ -527,3 +558,13 @@ def test_cli_tunes_in_the_pipelines_trust_region_moved_by_safe_gains(
     assert "--safe-gains applies to --box trust" in capsys.readouterr().err
     assert main([*args, "--safe-gains", "3", "-4", "50", "2"]) == 2
     assert "finite positive" in capsys.readouterr().err
+    # with its recorded RMSE the safe run is the incumbent, as in the clinic's tuning job
+    safe = ["--safe-gains", "3", "4", "50", "2"]
+    assert main([*args, *safe, "--safe-rmse", "2.5"]) == 0
+    note = json.loads(capsys.readouterr().out)["settings"]["incumbent"]
+    assert note["gains"] == {"alpha1": 3.0, "alpha2": 4.0, "ks": 50.0, "beta": 2.0}
+    assert note["recorded_rmse_deg"] == 2.5
+    assert main([*args, *safe, "--safe-rmse", "2.5", "--safe-rmse", "3"]) == 2
+    assert "one --safe-rmse per --safe-gains" in capsys.readouterr().err
+    assert main([*args, *safe, "--safe-rmse", "-1"]) == 2
+    assert "rmse_deg must be finite and >= 0" in capsys.readouterr().err
