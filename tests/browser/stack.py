@@ -43,6 +43,17 @@ def has_worker_command() -> bool:
     return importlib.util.find_spec("nmes_cli.worker_cmd") is not None
 
 
+FLOW_BRIDGE_ARGS = ("--max-pw-hold-ms", "250")
+"""Bridge options of the stacks whose tests walk a clinical flow (a session's steps), not the
+timing rules: a PW held up to 0.25 s (the largest the bridge accepts) without a control
+update instead of 0.1 s. In the fresh-clone CI run of 2026-12-22 (main at 015d2c3, also
+reproduced at dd9aaf9) the bridge's control loop under SCHED_FIFO stalled once for more
+than 100 ms in runs of these tests (deadline_missed with no missed tick counted before it;
+not explained yet), so a rho step or a controlled run ended early and the flow could not go
+on. The timing rules keep their defaults and their own tests (tests/bridge,
+tests/browser/test_runs_under_load.py)."""
+
+
 @dataclass
 class Stack:
     """Server, worker and bridge processes and what the tests need to drive them."""

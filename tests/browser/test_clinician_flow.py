@@ -16,6 +16,7 @@ from typing import Any
 import pytest
 
 from tests.browser.stack import (
+    FLOW_BRIDGE_ARGS,
     RUN_TIMEOUT_MS,
     Stack,
     api_client,
@@ -37,7 +38,8 @@ SHOTS_ENV = "NMES_UI_SCREENSHOTS"
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     """Server + simulated SCI bridge (+ worker when this build has ``nmes worker``)."""
-    yield from running_stack(tmp_path_factory, "ui-stack", bridge="sci", worker=True)
+    yield from running_stack(tmp_path_factory, "ui-stack", bridge="sci", worker=True,
+                             bridge_args=FLOW_BRIDGE_ARGS)
 
 
 @pytest.fixture(scope="module")

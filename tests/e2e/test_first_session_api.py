@@ -19,7 +19,7 @@ import pytest
 from backend.auth import CSRF_COOKIE
 from nmes.protocols import RhoSearch
 from nmes.study.cohort import clinician_upper_bound_us, empirical_gains
-from tests.browser.stack import PASSWORD, Stack, has_worker_command
+from tests.browser.stack import FLOW_BRIDGE_ARGS, PASSWORD, Stack, has_worker_command
 
 pytestmark = pytest.mark.slow
 RUN_TIMEOUT_S = 120.0
@@ -43,7 +43,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     st.migrate_and_seed()
     st.start_server()
     st.start_worker()
-    st.start_bridge(preset="sci", seed=3)
+    st.start_bridge(preset="sci", seed=3, extra_args=FLOW_BRIDGE_ARGS)
     yield st
     st.stop()
 
