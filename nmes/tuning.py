@@ -929,14 +929,14 @@ def keep_incumbent(result: TuningResult, model: NarxMlp | Sequence[NarxMlp],
     list and the list keeps its length. ``result.settings["incumbent"]`` says what was
     compared and which won.
     """
-    objective = Objective(model, result.reference, result.condition, pw0_us=pw0_us,
-                          pw_upper_us=pw_upper_us, duration_s=duration_s,
-                          pw_variation_weight=float(result.settings.get(
-                              "pw_variation_weight", PW_VARIATION_WEIGHT_DEG)),
-                          box=result.box, uncertainty_k=float(result.settings.get(
-                              "uncertainty_k", UNCERTAINTY_K)))
     genes = np.asarray([incumbent_gains], dtype=np.float64)
-    sim = objective.resimulate(genes)
+    # what the tuner says of the incumbent, with the tuning's own cost settings
+    sim = simulate_gains(model, genes, result.reference, result.condition, pw0_us=pw0_us,
+                         pw_upper_us=pw_upper_us, duration_s=duration_s, box=result.box,
+                         pw_variation_weight=float(result.settings.get(
+                             "pw_variation_weight", PW_VARIATION_WEIGHT_DEG)),
+                         uncertainty_k=float(result.settings.get(
+                             "uncertainty_k", UNCERTAINTY_K)))
     inc = _candidates(sim, genes, sim.cost)[0]
     best = result.best
     margin_deg = abs(inc.rmse_deg - float(recorded_rmse_deg))
