@@ -26,6 +26,12 @@ import logging
 import os
 import sys
 import threading
+from dataclasses import dataclass
+
+try:
+    import resource
+except ImportError:  # not on Windows
+    resource = None  # type: ignore[assignment]
 
 log = logging.getLogger(__name__)
 
@@ -101,3 +107,50 @@ def as_helper() -> None:
     """In a thread that inherited the control thread's priority: drop to the helpers'."""
     if is_realtime():
         set_realtime(HELPER_PRIORITY)
+
+
+@dataclass(frozen=True)
+class ThreadCounters:
+    """What the kernel counted for the calling thread (Linux; zeros elsewhere).
+
+    Taken at a run's start and at a ``deadline_missed`` stop, the difference tells whether the
+    control thread faulted (a major fault waits for the disk), was preempted (involuntary
+    switches) or waited in the run queue while the PW was held (``/proc/thread-self/schedstat``).
+    Two system calls and a small file read: never per tick.
+    """
+
+    major_faults: int = 0
+    minor_faults: int = 0
+    voluntary_switches: int = 0
+    involuntary_switches: int = 0
+    cpu_s: float = 0.0
+    """CPU time of the thread (s)."""
+    run_queue_wait_s: float = 0.0
+    """Time the thread was runnable but not running (s)."""
+
+    @classmethod
+    def now(cls) -> ThreadCounters:
+        """The calling thread's counters."""
+        rusage_thread = getattr(resource, "RUSAGE_THREAD", None) if resource else None
+        if rusage_thread is None:
+            return cls()
+        ru = resource.getrusage(rusage_thread)
+        cpu_s = ru.ru_utime + ru.ru_stime
+        wait_s = 0.0
+        try:
+            with open("/proc/thread-self/schedstat") as f:
+                run_ns, wait_ns, _ = f.read().split()
+            cpu_s, wait_s = int(run_ns) / 1e9, int(wait_ns) / 1e9
+        except (OSError, ValueError):
+            pass
+        return cls(ru.ru_majflt, ru.ru_minflt, ru.ru_nvcsw, ru.ru_nivcsw, cpu_s, wait_s)
+
+    def since(self, start: ThreadCounters) -> str:
+        """The counts from ``start`` to these, in words (for the log)."""
+        return (f"control thread since the run's start: {self.major_faults - start.major_faults}"
+                f" major / {self.minor_faults - start.minor_faults} minor faults, "
+                f"{self.involuntary_switches - start.involuntary_switches} involuntary / "
+                f"{self.voluntary_switches - start.voluntary_switches} voluntary switches, "
+                f"{(self.cpu_s - start.cpu_s) * 1e3:.1f} ms on the CPU, "
+                f"{(self.run_queue_wait_s - start.run_queue_wait_s) * 1e3:.1f} ms runnable "
+                f"but waiting")

@@ -14,6 +14,12 @@ deadlines are reported, not a stop cause: the run stops when the PW has been hel
 ``SafetyConfig.max_pw_hold_s`` without a control update, or the angle is older than
 ``max_angle_age_s`` (bridge/safety.py says why these limits).
 
+When the hold rule stops a run, its :class:`RunEnd` says where the time between the last PW
+command and the check that found it too old went (:class:`Stall`): the rest of the tick that
+commanded it (sample handed to the journal, the ``on_sample`` hook, the bookkeeping), the
+sleep to the next deadline and how late the wake-up was, and that tick's reference, goniometer
+read and reading age. The loop takes a few clock stamps per tick for this, nothing else.
+
 Python's cyclic garbage collector stops every thread while it scans; in a process with a web
 client and a database driver loaded a full collection takes hundreds of ms (measured: 0.53 s),
 i.e. a hundred missed ticks. The runner therefore collects once before the first tick and
@@ -37,6 +43,7 @@ import numpy as np
 from bridge.clock import Clock
 from bridge.drivers import Device
 from bridge.plan import RhoTestSequence, RunPlan, build_program
+from bridge.realtime import ThreadCounters
 from bridge.safety import (
     GuardedStimulator,
     LinkMonitor,
@@ -103,6 +110,78 @@ class TimingStats:
                 "jitter_ms": self.jitter_ms, "missed_deadlines": self.missed_deadlines}
 
 
+STALL_PHASES = ("sink", "hook", "bookkeeping", "sleep", "wake_up", "reference", "read",
+                "reading_age")
+"""The consecutive phases between a tick's PW command and the next tick's hold check."""
+
+
+@dataclass(frozen=True)
+class Stall:
+    """Where the time went when the PW was held too long (a ``deadline_missed`` stop; ms).
+
+    The phases follow each other from the PW command of the last tick that delivered one to
+    the hold check of the tick that stopped, so they add up to ``held_ms``.
+
+    Attributes
+    ----------
+    held_ms : time from the last PW command to the check that stopped the run.
+    limit_ms : ``max_pw_hold_s``.
+    wake_late_ms : how long after its deadline the stopping tick woke up (its sleep returned
+        and the thread ran Python again: includes waiting for the CPU and for the GIL).
+    sink_ms, hook_ms, bookkeeping_ms : the commanding tick after its PW: the sample handed to
+        the journal's buffer, the ``on_sample`` hook, the loop's own bookkeeping (timing
+        statistics, missed slots).
+    sleep_ms : the planned sleep to the stopping tick's deadline (0 if it had passed).
+    wake_up_ms : from that deadline (or the end of the commanding tick, if later) until the
+        thread ran again.
+    reference_ms, read_ms, reading_age_ms : the stopping tick before its check: the
+        program's reference, the goniometer read, the reading's age.
+    phase : the phase that took longest, the planned sleep left out.
+    """
+
+    held_ms: float
+    limit_ms: float
+    wake_late_ms: float
+    sink_ms: float
+    hook_ms: float
+    bookkeeping_ms: float
+    sleep_ms: float
+    wake_up_ms: float
+    reference_ms: float
+    read_ms: float
+    reading_age_ms: float
+    phase: str
+
+    @classmethod
+    def from_stamps(cls, limit_s: float, deadline: float, pw: float, sunk: float,
+                    hooked: float, ended: float, woke: float, referenced: float,
+                    read: float, checked: float) -> Stall:
+        """The stall from the loop's clock stamps (s): the commanding tick's PW command,
+        sample handed over, hook done, end; the stopping tick's deadline, wake-up, reference
+        computed, reading read and hold check."""
+        slept_to = max(ended, min(deadline, woke))
+        phases = {"sink": sunk - pw, "hook": hooked - sunk, "bookkeeping": ended - hooked,
+                  "sleep": slept_to - ended, "wake_up": woke - slept_to,
+                  "reference": referenced - woke, "read": read - referenced,
+                  "reading_age": checked - read}
+        ms = {name: round(max(v, 0.0) * 1e3, 3) for name, v in phases.items()}
+        phase = max((n for n in STALL_PHASES if n != "sleep"), key=lambda n: ms[n])
+        return cls(held_ms=round((checked - pw) * 1e3, 3), limit_ms=round(limit_s * 1e3, 3),
+                   wake_late_ms=round(max(woke - deadline, 0.0) * 1e3, 3),
+                   **{f"{n}_ms": ms[n] for n in STALL_PHASES}, phase=phase)
+
+    def report(self) -> dict[str, float | str]:
+        """The ``timing.stall`` object of the finish report."""
+        return asdict(self)
+
+    def describe(self) -> str:
+        """One line for the bridge's log."""
+        parts = ", ".join(f"{n} {getattr(self, n + '_ms'):.1f}" for n in STALL_PHASES)
+        return (f"PW held {self.held_ms:.1f} ms (limit {self.limit_ms:g} ms), mostly in "
+                f"{self.phase}; woke {self.wake_late_ms:.1f} ms after the deadline; phases "
+                f"(ms): {parts}")
+
+
 @dataclass(frozen=True)
 class RunEnd:
     """How a run ended, as reported to the backend with ``finish``."""
@@ -116,6 +195,8 @@ class RunEnd:
     rho_result: dict[str, Any] | None = None
     stop_latency_s: float | None = None
     """For external stops: time from the request's arrival to PW 0 (s, real clock)."""
+    stall: Stall | None = None
+    """For ``deadline_missed`` stops: where the time went while the PW was held."""
 
     def as_dict(self) -> dict[str, Any]:
         """Everything, for logs and benchmarks."""
@@ -192,6 +273,10 @@ class Runner:
         n_recorded = 0
         cause: StopCause | None = None
         t = 0.0
+        stall: Stall | None = None
+        counters = ThreadCounters.now()  # and again at a stall: what the kernel saw meanwhile
+        # clock stamps of the tick that commanded the last PW (the hold rule counts from it)
+        t_pw = t_sunk = t_hooked = t_end = 0.0
         t0 = clock.now()
         k = 0
         while k < n:
@@ -205,10 +290,13 @@ class Runner:
                 # the reference of this instant, also for the sample that records a stop
                 # (a stopped run's reference does not drop to 0 at its end)
                 ref = program.reference_deg(t)
+                t_ref = clock.now()
                 raw = read()
+                t_read = clock.now()
                 angle = None if raw is None else raw - rest
-                cause = monitor.check(t, angle, now_s=clock.now(),
-                                      angle_age_s=reading_age() if reading_age else None)
+                age = reading_age() if reading_age else None
+                t_check = clock.now()
+                cause = monitor.check(t, angle, now_s=t_check, angle_age_s=age)
                 if cause is None and angle is not None:  # check() rejects a missing angle
                     cause = monitor.check_tracking(t, ts, ref, angle)
                 if cause is not None or angle is None:
@@ -217,13 +305,22 @@ class Runner:
                     if angle is not None and math.isfinite(angle):
                         sink.add(t, ref, angle, 0.0, extras())
                         n_recorded += 1
+                    if cause is StopCause.DEADLINE_MISSED:
+                        stall = Stall.from_stamps(
+                            self.config.max_pw_hold_s, deadline, t_pw, t_sunk, t_hooked,
+                            t_end, woke, t_ref, t_read, t_check)
+                        log.warning("run %s: %s", plan.run_id,
+                                    ThreadCounters.now().since(counters))
                     break
                 pw = stim.set_pw_us(program.tick(t, angle))
-                monitor.note_pw(clock.now())
+                t_pw = clock.now()
+                monitor.note_pw(t_pw)
                 sink.add(t, ref, angle, pw, extras())
                 n_recorded += 1
+                t_sunk = clock.now()
                 if hook is not None:
                     hook(t, ref, angle, pw)
+                t_hooked = clock.now()
             except Exception:
                 log.exception("run %s: error in tick at t=%.3f s", plan.run_id, t)
                 stim.set_pw_us(0.0)
@@ -238,6 +335,7 @@ class Runner:
             missed = max(0, slot - k)
             missed_total += missed  # reported (timing), not a stop cause by itself
             k = max(k + 1, slot)
+            t_end = clock.now()
         latency = None
         if cause in (StopCause.BROWSER_STOP, StopCause.BRIDGE_SHUTDOWN) and self.signal.received_at:
             latency = time.monotonic() - self.signal.received_at
@@ -248,11 +346,13 @@ class Runner:
         timing = TimingStats.from_samples(compute_s, late_s, missed_total)
         rho = program.result() if isinstance(program, RhoTestSequence) else None
         if cause is not None:
-            log.warning("run %s stopped at t=%.3f s: %s", plan.run_id, t, cause.value)
+            log.warning("run %s stopped at t=%.3f s: %s%s", plan.run_id, t, cause.value,
+                        f" ({stall.describe()})" if stall else "")
         return RunEnd(
             run_id=plan.run_id, status="stopped" if cause else "completed",
             stop_cause=cause.value if cause else None, stop_t_s=t if cause else None,
-            n_samples=n_recorded, timing=timing, rho_result=rho, stop_latency_s=latency)
+            n_samples=n_recorded, timing=timing, rho_result=rho, stop_latency_s=latency,
+            stall=stall)
 
 
 @contextmanager

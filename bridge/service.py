@@ -268,17 +268,22 @@ class Bridge:
             self.current_signal, self.current_run_id = None, None
         self.writer.submit("finish_run", plan.run_id, finish_report(outcome, buf.n_chunks))
         self.outcomes.append(outcome)
-        log.info("run %s %s%s: %d samples in %d chunks, tick p99 %.3f ms, %d missed",
+        log.info("run %s %s%s: %d samples in %d chunks, tick p99 %.3f ms, %d missed%s",
                  plan.run_id, outcome.status,
                  f" ({outcome.stop_cause} at {outcome.stop_t_s:.3f} s)" if outcome.stop_cause
                  else "", outcome.n_samples, buf.n_chunks, outcome.timing.tick_p99_ms,
-                 outcome.timing.missed_deadlines)
+                 outcome.timing.missed_deadlines,
+                 f"; {outcome.stall.describe()}" if outcome.stall else "")
         return outcome
 
 
 def finish_report(outcome: RunEnd, n_chunks: int) -> dict[str, Any]:
-    """The body of ``POST runs/{id}/finish`` for a run's outcome."""
+    """The body of ``POST runs/{id}/finish`` for a run's outcome (a ``deadline_missed`` stop's
+    :class:`~bridge.runner.Stall` goes in ``timing.stall``)."""
+    timing: dict[str, Any] = dict(outcome.timing.report())
+    if outcome.stall is not None:
+        timing["stall"] = outcome.stall.report()
     return {"status": outcome.status, "stop_cause": outcome.stop_cause,
             "stop_t_s": outcome.stop_t_s, "n_chunks": n_chunks,
-            "n_samples": outcome.n_samples, "timing": outcome.timing.report(),
+            "n_samples": outcome.n_samples, "timing": timing,
             "rho_result": outcome.rho_result}

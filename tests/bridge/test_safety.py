@@ -7,10 +7,13 @@ sees it on (one control tick, 5 ms, at most after the cause) and that the cause 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 
+from bridge.clock import SimulatedClock
 from bridge.plan import RunPlan
+from bridge.runner import STALL_PHASES, RunEnd, Stall
 from bridge.safety import (
     GuardedStimulator,
     LinkMonitor,
@@ -19,6 +22,7 @@ from bridge.safety import (
     SafetyError,
     StopCause,
 )
+from bridge.service import finish_report
 from nmes.metrics import LOSS_DURATION_S, tec_s
 from tests.bridge.rig import FaultyGoniometer, Rig, SlowGoniometer, controlled_plan
 
@@ -191,6 +195,72 @@ def test_a_pw_held_just_under_the_limit_does_not_stop(rig: Rig) -> None:
     outcome, _ = rig.run(controlled_plan(duration_s=4.0), config=SafetyConfig(link_lost_s=None),
                          on_sample=stall)
     assert outcome.status == "completed" and outcome.timing.missed_deadlines > 100
+
+
+class OversleepingClock(SimulatedClock):
+    """A simulated clock whose first sleep to a deadline at or after ``from_s`` returns
+    ``late_s`` late (a thread the kernel, the hypervisor or the GIL kept waiting)."""
+
+    def __init__(self, from_s: float, late_s: float) -> None:
+        super().__init__()
+        self.from_s, self.late_s, self.overslept = from_s, late_s, False
+
+    def sleep_until(self, deadline_s: float) -> None:
+        super().sleep_until(deadline_s)
+        if not self.overslept and deadline_s >= self.from_s - 1e-9:
+            self.overslept = True
+            self.advance(self.late_s)
+
+
+def assert_held_too_long(outcome: RunEnd, phase: str, phase_ms: float) -> Stall:
+    """A deadline_missed stop whose account adds up and blames ``phase`` for ``phase_ms``."""
+    assert outcome.stop_cause == "deadline_missed" and outcome.stall is not None
+    stall = outcome.stall
+    phases = [getattr(stall, f"{name}_ms") for name in STALL_PHASES]
+    assert stall.held_ms > stall.limit_ms == 100.0
+    assert sum(phases) == pytest.approx(stall.held_ms, abs=0.01)
+    assert stall.phase == phase and getattr(stall, f"{phase}_ms") == pytest.approx(phase_ms)
+    # the report and the log line carry it
+    assert finish_report(outcome, 1)["timing"]["stall"] == stall.report()
+    assert f"mostly in {phase}" in stall.describe()
+    return stall
+
+
+def test_a_slow_goniometer_read_is_named_as_the_stall(rig: Rig) -> None:
+    rig.goniometer = SlowGoniometer(rig.sim, rig.clock, 1.0, 0.15)
+    outcome, _ = rig.run(controlled_plan(), config=SafetyConfig(link_lost_s=None))
+    stall = assert_held_too_long(outcome, "read", 150.0)
+    # PW at 0.995 s, asleep to 1.0 s, woke on time, then the read took 150 ms
+    assert stall.held_ms == pytest.approx(155.0) and stall.sleep_ms == pytest.approx(5.0)
+    assert stall.wake_late_ms == 0.0 and stall.hook_ms == 0.0
+
+
+def test_a_slow_hook_is_named_as_the_stall(rig: Rig) -> None:
+    def stall_hook(t_s: float, *_: float) -> None:
+        if abs(t_s - 1.0) < 1e-9:
+            rig.clock.advance(0.15)
+
+    outcome, _ = rig.run(controlled_plan(), config=SafetyConfig(link_lost_s=None),
+                         on_sample=stall_hook)
+    stall = assert_held_too_long(outcome, "hook", 150.0)
+    # the next tick took the slot the hook ended in: no sleep, no late wake-up, a fast read
+    assert stall.held_ms == pytest.approx(150.0) and stall.sleep_ms == 0.0
+    assert stall.wake_late_ms == 0.0 and stall.read_ms == 0.0
+
+
+def test_a_late_wake_up_is_named_as_the_stall(tmp_path: Path) -> None:
+    rig = Rig(tmp_path, clock=OversleepingClock(1.0, 0.15))
+    outcome, _ = rig.run(controlled_plan(), config=SafetyConfig(link_lost_s=None))
+    stall = assert_held_too_long(outcome, "wake_up", 150.0)
+    assert stall.wake_late_ms == pytest.approx(150.0) and stall.read_ms == 0.0
+    assert outcome.timing.missed_deadlines == 0  # the stall is in no tick's statistics
+
+
+def test_a_stop_for_another_cause_has_no_stall_account(rig: Rig) -> None:
+    rig.goniometer = FaultyGoniometer(rig.sim, rig.clock, 1.0, lambda _: None)
+    outcome, _ = rig.run(controlled_plan(), config=SafetyConfig(link_lost_s=None))
+    assert outcome.stop_cause == "angle_missing" and outcome.stall is None
+    assert "stall" not in finish_report(outcome, 1)["timing"]
 
 
 def test_jitter_on_every_tick_endangers_nobody_and_stops_nothing(rig: Rig) -> None:
