@@ -7,9 +7,10 @@ import re
 from typing import Annotated, Any, Literal
 
 from fastapi import Path
-from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, computed_field
 
 from backend.services.recording_store import MAX_CHUNK_SAMPLES, MAX_CHUNKS
+from backend.services.run_text import stall_text
 from nmes.control import STIMULATOR_PW_LIMIT_US
 
 MAX_ID = 2_147_483_647
@@ -423,6 +424,13 @@ class RunOut(Orm):
     voided_at: dt.datetime | None = None
     void_reason: str | None = None
 
+    @computed_field  # type: ignore[prop-decorator]
+    @property
+    def stop_detail(self) -> str | None:
+        """A ``deadline_missed`` stop's account in words: how long the PW was held and where
+        the time went (from the bridge's ``timing.stall``)."""
+        return stall_text(self.timing) if self.stop_cause == "deadline_missed" else None
+
 
 class VoidIn(BaseModel):
     """Why a run is voided (kept, but out of training and the tables)."""
@@ -524,6 +532,31 @@ class ChunkOut(BaseModel):
     stored: bool
 
 
+StallMs = Annotated[float, NUMBER, Field(ge=0, le=3_600_000, allow_inf_nan=False)]
+
+
+class Stall(BaseModel):
+    """Where the time went when the bridge's hold rule stopped a run (``deadline_missed``).
+
+    The phases (ms) follow each other from the last PW command to the check that found it
+    held too long (docs/device-api.md, ``finish``).
+    """
+
+    held_ms: StallMs
+    limit_ms: StallMs
+    wake_late_ms: StallMs
+    sink_ms: StallMs
+    hook_ms: StallMs
+    bookkeeping_ms: StallMs
+    sleep_ms: StallMs
+    wake_up_ms: StallMs
+    reference_ms: StallMs
+    read_ms: StallMs
+    reading_age_ms: StallMs
+    phase: Literal["sink", "hook", "bookkeeping", "sleep", "wake_up", "reference", "read",
+                   "reading_age"]
+
+
 class Timing(BaseModel):
     """Real-time statistics of the bridge's loop."""
 
@@ -531,6 +564,8 @@ class Timing(BaseModel):
     tick_p99_ms: Annotated[float, NUMBER, Field(ge=0, allow_inf_nan=False)] | None = None
     jitter_ms: Annotated[float, NUMBER, Field(ge=0, allow_inf_nan=False)] | None = None
     missed_deadlines: Annotated[int, NUMBER, Field(ge=0, le=MAX_ID)] = 0
+    stall: Stall | None = None
+    """A ``deadline_missed`` stop's account of the held PW (None for other ends)."""
 
 
 class RhoStep(BaseModel):

@@ -73,7 +73,7 @@ def run_view(run: Run) -> dict[str, Any]:
     out["gains"] = ({k: out[k] for k in ("alpha1", "alpha2", "ks", "beta")}
                     if run.alpha1 is not None else None)
     out["ended_at"] = out["finished_at"]
-    out["stop"] = stop_text(run.stop_cause)
+    out["stop"] = stop_text(run.stop_cause, run.timing)
     return out
 
 
@@ -146,7 +146,7 @@ def rho_points(db: Session, run_list: Sequence[Run]) -> list[dict[str, Any]]:
             continue
         steps = (run.rho_result or {}).get("steps") or []
         about = {"run_id": run.id, "id": run.id, "mode": run.mode or "", "status": run.status,
-                 "complete": run.complete, "stop": stop_text(run.stop_cause),
+                 "complete": run.complete, "stop": stop_text(run.stop_cause, run.timing),
                  "stop_t_s": run.stop_t_s, "duration_s": run.duration_s}
         if steps:
             points += [{"pw_us": float(s["pw_us"]), "angle_deg": float(s["angle_deg"]), **about}

@@ -55,13 +55,51 @@ STOP_CAUSES: dict[str, tuple[str, str]] = {
 """stop cause -> (what happened, what to do next)."""
 
 
-def stop_text(cause: str | None) -> dict[str, str] | None:
-    """The words of ``cause`` ({cause, what, next}); an unknown cause is named as it is."""
+STALL_PHASES: dict[str, str] = {
+    "sink": "handing the sample to the bridge's journal",
+    "hook": "the bridge's per-sample hook (live view)",
+    "bookkeeping": "the control loop's own bookkeeping",
+    "sleep": "the wait for the next tick",
+    "wake_up": "waking up for the next tick (the bridge PC ran something else first)",
+    "reference": "computing the reference",
+    "read": "reading the goniometer",
+    "reading_age": "asking the goniometer how old its reading was",
+}
+"""A stall's phase (``timing.stall.phase`` of the bridge's report) in words."""
+
+
+def stall_text(timing: dict[str, Any] | None) -> str | None:
+    """Where the time went in a ``deadline_missed`` stop, from the bridge's ``timing.stall``
+    (None when the report has none, e.g. an older bridge)."""
+    stall = (timing or {}).get("stall")
+    if not isinstance(stall, dict):
+        return None
+    try:
+        phase = str(stall["phase"])
+        after_pw = stall["sink_ms"] + stall["hook_ms"] + stall["bookkeeping_ms"]
+        return (f"The PW was held {stall['held_ms']:.0f} ms (limit {stall['limit_ms']:.0f} ms), "
+                f"most of it in {STALL_PHASES.get(phase, phase)} "
+                f"({stall[phase + '_ms']:.1f} ms). The control tick woke "
+                f"{stall['wake_late_ms']:.1f} ms after its deadline; the previous tick's work "
+                f"after its PW took {after_pw:.1f} ms, this tick's goniometer read "
+                f"{stall['read_ms']:.1f} ms.")
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def stop_text(cause: str | None,
+              timing: dict[str, Any] | None = None) -> dict[str, str] | None:
+    """The words of ``cause`` ({cause, what, next}, and ``detail`` where the bridge said more:
+    a stall's account from ``timing``); an unknown cause is named as it is."""
     if not cause:
         return None
     what, nxt = STOP_CAUSES.get(cause, (f"Stopped ({cause.replace('_', ' ')}).",
                                         "Repeat the run when ready."))
-    return {"cause": cause, "what": what, "next": nxt}
+    out = {"cause": cause, "what": what, "next": nxt}
+    detail = stall_text(timing) if cause == "deadline_missed" else None
+    if detail:
+        out["detail"] = detail
+    return out
 
 
 def stop_causes_json() -> dict[str, Any]:

@@ -355,3 +355,42 @@ def test_a_run_without_device_belongs_to_no_device(world: World, db: Session) ->
         r = world.client(who).put(f"/api/v1/device/runs/{imported.id}/chunks/0",
                                   json=chunk_body(0.0, 5))
         assert r.status_code == 403
+
+
+def test_a_stall_account_reaches_the_clinician(world: World) -> None:
+    rid = claim_and_start(world)["run_id"]
+    dev, clin = world.client("device"), world.client("clinician")
+    assert dev.put(f"/api/v1/device/runs/{rid}/chunks/0",
+                   json=chunk_body(0.0, 200)).status_code == 201
+    stall = {"held_ms": 155.0, "limit_ms": 100.0, "wake_late_ms": 0.0, "sink_ms": 0.01,
+             "hook_ms": 0.0, "bookkeeping_ms": 0.01, "sleep_ms": 4.98, "wake_up_ms": 0.0,
+             "reference_ms": 0.0, "read_ms": 150.0, "reading_age_ms": 0.0, "phase": "read"}
+    finish = {"status": "stopped", "stop_cause": "deadline_missed", "stop_t_s": 1.0,
+              "n_chunks": 1, "n_samples": 200,
+              "timing": {"tick_p50_ms": 0.1, "tick_p99_ms": 0.5, "jitter_ms": 0.05,
+                         "missed_deadlines": 0, "stall": stall}}
+    assert dev.post(f"/api/v1/device/runs/{rid}/finish", json=finish).status_code == 200
+    run = clin.get(f"/api/v1/runs/{rid}").json()
+    assert run["timing"]["stall"] == stall
+    detail = run["stop_detail"]
+    assert "held 155 ms (limit 100 ms)" in detail and "reading the goniometer (150.0 ms)" in detail
+    assert "woke 0.0 ms after its deadline" in detail
+    # an account that names no known phase is refused
+    bad = {**finish, "timing": {**finish["timing"], "stall": {**stall, "phase": "elsewhere"}}}
+    assert dev.post(f"/api/v1/device/runs/{rid}/finish", json=bad).status_code == 422
+
+
+def test_stop_words_of_a_stall() -> None:
+    from backend.services.run_text import stall_text, stop_text
+
+    stall = {"held_ms": 180.4, "limit_ms": 100.0, "wake_late_ms": 176.0, "sink_ms": 0.02,
+             "hook_ms": 0.0, "bookkeeping_ms": 0.01, "sleep_ms": 4.3, "wake_up_ms": 176.0,
+             "reference_ms": 0.01, "read_ms": 0.05, "reading_age_ms": 0.0, "phase": "wake_up"}
+    words = stop_text("deadline_missed", {"stall": stall})
+    assert words is not None and words["detail"] == stall_text({"stall": stall})
+    assert words["detail"].startswith("The PW was held 180 ms (limit 100 ms), most of it in "
+                                      "waking up for the next tick")
+    assert "previous tick's work after its PW took 0.0 ms" in words["detail"]
+    assert "detail" not in (stop_text("deadline_missed", {"tick_p99_ms": 0.3}) or {})
+    assert "detail" not in (stop_text("angle_missing", {"stall": stall}) or {})
+    assert stall_text({"stall": {"phase": "read"}}) is None  # an incomplete account: no words

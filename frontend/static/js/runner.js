@@ -57,7 +57,9 @@ export function stopWords(run) {
   if (!run.stop_cause) return "";
   const c = CAUSES[run.stop_cause] || { what: `Stopped (${run.stop_cause.replaceAll("_", " ")}).`, next: "Repeat the run when ready." };
   const at = run.stop_t_s !== null && run.stop_t_s !== undefined ? ` (at ${Number(run.stop_t_s).toFixed(1)} s of ${run.duration_s} s)` : "";
-  return `<p class="stop-explained" data-stop-cause="${esc(run.stop_cause)}">${esc(c.what)}${at} <strong>Next:</strong> ${esc(c.next)}</p>`;
+  // the bridge's account of a stall (how long the PW was held, where the time went)
+  const detail = run.stop_detail ? ` <span class="stop-detail">${esc(run.stop_detail)}</span>` : "";
+  return `<p class="stop-explained" data-stop-cause="${esc(run.stop_cause)}">${esc(c.what)}${at}${detail} <strong>Next:</strong> ${esc(c.next)}</p>`;
 }
 
 export async function requestStop() {
