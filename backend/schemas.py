@@ -555,6 +555,14 @@ class Stall(BaseModel):
     reading_age_ms: StallMs
     phase: Literal["sink", "hook", "bookkeeping", "sleep", "wake_up", "reference", "read",
                    "reading_age"]
+    window_ms: StallMs | None = None
+    """The window around the stall in which the kernel's counters below were taken."""
+    steal_ms: StallMs | None = None
+    """The machine's steal time (all virtual CPUs): the hypervisor ran something else."""
+    run_queue_wait_ms: StallMs | None = None
+    cpu_ms: StallMs | None = None
+    major_faults: Annotated[int, NUMBER, Field(ge=0, le=MAX_ID)] | None = None
+    involuntary_switches: Annotated[int, NUMBER, Field(ge=0, le=MAX_ID)] | None = None
 
 
 class Timing(BaseModel):

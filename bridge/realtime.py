@@ -22,10 +22,12 @@ nothing changes and the functions return False.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import sys
 import threading
+import time
 from dataclasses import dataclass
 
 try:
@@ -111,46 +113,86 @@ def as_helper() -> None:
 
 @dataclass(frozen=True)
 class ThreadCounters:
-    """What the kernel counted for the calling thread (Linux; zeros elsewhere).
+    """What the kernel counted for the calling thread, and the machine's steal time (Linux).
 
-    Taken at a run's start and at a ``deadline_missed`` stop, the difference tells whether the
-    control thread faulted (a major fault waits for the disk), was preempted (involuntary
-    switches) or waited in the run queue while the PW was held (``/proc/thread-self/schedstat``).
-    Two system calls and a small file read: never per tick.
+    The difference of two samples tells where a stalled control thread was: stolen by the
+    hypervisor (the virtual CPU did not run: ``steal_s``, all CPUs), runnable but kept waiting
+    by the guest's scheduler (``run_queue_wait_s``), faulting (``major_faults``), or none of
+    these (blocked in the process: the GIL, a lock, I/O).
     """
 
+    at_s: float = 0.0
+    """``time.monotonic()`` of the sample."""
     major_faults: int = 0
-    minor_faults: int = 0
-    voluntary_switches: int = 0
     involuntary_switches: int = 0
     cpu_s: float = 0.0
     """CPU time of the thread (s)."""
     run_queue_wait_s: float = 0.0
     """Time the thread was runnable but not running (s)."""
+    steal_s: float = 0.0
+    """Time the hypervisor ran something else on the machine's virtual CPUs (s, all CPUs;
+    10 ms resolution)."""
 
-    @classmethod
-    def now(cls) -> ThreadCounters:
-        """The calling thread's counters."""
-        rusage_thread = getattr(resource, "RUSAGE_THREAD", None) if resource else None
-        if rusage_thread is None:
-            return cls()
-        ru = resource.getrusage(rusage_thread)
-        cpu_s = ru.ru_utime + ru.ru_stime
-        wait_s = 0.0
+    def minus(self, start: ThreadCounters) -> CounterWindow:
+        """The counts from ``start`` to this sample."""
+        return CounterWindow(
+            window_ms=round((self.at_s - start.at_s) * 1e3, 1),
+            steal_ms=round((self.steal_s - start.steal_s) * 1e3, 1),
+            run_queue_wait_ms=round((self.run_queue_wait_s - start.run_queue_wait_s) * 1e3, 3),
+            cpu_ms=round((self.cpu_s - start.cpu_s) * 1e3, 3),
+            major_faults=self.major_faults - start.major_faults,
+            involuntary_switches=self.involuntary_switches - start.involuntary_switches)
+
+
+@dataclass(frozen=True)
+class CounterWindow:
+    """:class:`ThreadCounters` from one sample to a later one (ms and counts)."""
+
+    window_ms: float
+    steal_ms: float
+    run_queue_wait_ms: float
+    cpu_ms: float
+    major_faults: int
+    involuntary_switches: int
+
+
+class KernelProbe:
+    """Samples :class:`ThreadCounters` of the thread that created it, cheaply: two ``pread``
+    of files kept open and one ``getrusage`` (about 25 us), for a loop to take every fraction
+    of a second, never per tick. Where a source is missing its counts stay 0; ``available``
+    is False when there is none at all (not Linux).
+    """
+
+    def __init__(self) -> None:
+        self._fds: dict[str, int] = {}
+        for name, path in (("stat", "/proc/stat"), ("sched", "/proc/thread-self/schedstat")):
+            with contextlib.suppress(OSError):
+                self._fds[name] = os.open(path, os.O_RDONLY)
+        self._rusage = getattr(resource, "RUSAGE_THREAD", None) if resource else None
+        self._tick_s = 1.0 / os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 0.01
+        self.available = bool(self._fds) or self._rusage is not None
+
+    def sample(self) -> ThreadCounters:
+        """The counters now."""
+        at = time.monotonic()
+        majflt = nivcsw = 0
+        cpu_s = wait_s = steal_s = 0.0
+        if self._rusage is not None:
+            ru = resource.getrusage(self._rusage)
+            majflt, nivcsw, cpu_s = ru.ru_majflt, ru.ru_nivcsw, ru.ru_utime + ru.ru_stime
         try:
-            with open("/proc/thread-self/schedstat") as f:
-                run_ns, wait_ns, _ = f.read().split()
-            cpu_s, wait_s = int(run_ns) / 1e9, int(wait_ns) / 1e9
-        except (OSError, ValueError):
+            if "sched" in self._fds:
+                run_ns, wait_ns, _ = os.pread(self._fds["sched"], 128, 0).split()
+                cpu_s, wait_s = int(run_ns) / 1e9, int(wait_ns) / 1e9
+            if "stat" in self._fds:
+                cpu = os.pread(self._fds["stat"], 256, 0).split(b"\n", 1)[0].split()
+                steal_s = int(cpu[8]) * self._tick_s  # "cpu user nice system idle ... steal"
+        except (OSError, ValueError, IndexError):
             pass
-        return cls(ru.ru_majflt, ru.ru_minflt, ru.ru_nvcsw, ru.ru_nivcsw, cpu_s, wait_s)
+        return ThreadCounters(at, majflt, nivcsw, cpu_s, wait_s, steal_s)
 
-    def since(self, start: ThreadCounters) -> str:
-        """The counts from ``start`` to these, in words (for the log)."""
-        return (f"control thread since the run's start: {self.major_faults - start.major_faults}"
-                f" major / {self.minor_faults - start.minor_faults} minor faults, "
-                f"{self.involuntary_switches - start.involuntary_switches} involuntary / "
-                f"{self.voluntary_switches - start.voluntary_switches} voluntary switches, "
-                f"{(self.cpu_s - start.cpu_s) * 1e3:.1f} ms on the CPU, "
-                f"{(self.run_queue_wait_s - start.run_queue_wait_s) * 1e3:.1f} ms runnable "
-                f"but waiting")
+    def close(self) -> None:
+        """Close the files."""
+        for fd in self._fds.values():
+            os.close(fd)
+        self._fds.clear()

@@ -35,7 +35,7 @@ import math
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -43,7 +43,7 @@ import numpy as np
 from bridge.clock import Clock
 from bridge.drivers import Device
 from bridge.plan import RhoTestSequence, RunPlan, build_program
-from bridge.realtime import ThreadCounters
+from bridge.realtime import CounterWindow, KernelProbe, ThreadCounters
 from bridge.safety import (
     GuardedStimulator,
     LinkMonitor,
@@ -110,6 +110,10 @@ class TimingStats:
                 "jitter_ms": self.jitter_ms, "missed_deadlines": self.missed_deadlines}
 
 
+PROBE_EVERY_S = 0.25
+"""How often the loop samples the kernel's counters (:class:`~bridge.realtime.KernelProbe`,
+about 25 us each), so that a stall's account can say what the kernel saw around it."""
+
 STALL_PHASES = ("sink", "hook", "bookkeeping", "sleep", "wake_up", "reference", "read",
                 "reading_age")
 """The consecutive phases between a tick's PW command and the next tick's hold check."""
@@ -137,6 +141,12 @@ class Stall:
     reference_ms, read_ms, reading_age_ms : the stopping tick before its check: the
         program's reference, the goniometer read, the reading's age.
     phase : the phase that took longest, the planned sleep left out.
+    window_ms, steal_ms, run_queue_wait_ms, cpu_ms, major_faults, involuntary_switches : what
+        the kernel counted in a window that holds the stall (from the loop's last sample of
+        :class:`~bridge.realtime.ThreadCounters`, at most :data:`PROBE_EVERY_S` before the
+        commanding tick, to the check): the machine's steal time (the hypervisor ran
+        something else on its virtual CPUs), the control thread's time runnable but waiting,
+        its CPU time, major faults and preemptions. None where the kernel does not say.
     """
 
     held_ms: float
@@ -151,14 +161,22 @@ class Stall:
     read_ms: float
     reading_age_ms: float
     phase: str
+    window_ms: float | None = None
+    steal_ms: float | None = None
+    run_queue_wait_ms: float | None = None
+    cpu_ms: float | None = None
+    major_faults: int | None = None
+    involuntary_switches: int | None = None
 
     @classmethod
     def from_stamps(cls, limit_s: float, deadline: float, pw: float, sunk: float,
                     hooked: float, ended: float, woke: float, referenced: float,
-                    read: float, checked: float) -> Stall:
+                    read: float, checked: float,
+                    kernel: CounterWindow | None = None) -> Stall:
         """The stall from the loop's clock stamps (s): the commanding tick's PW command,
         sample handed over, hook done, end; the stopping tick's deadline, wake-up, reference
-        computed, reading read and hold check."""
+        computed, reading read and hold check; ``kernel``: :meth:`ThreadCounters.minus` over
+        a window that holds them."""
         slept_to = max(ended, min(deadline, woke))
         phases = {"sink": sunk - pw, "hook": hooked - sunk, "bookkeeping": ended - hooked,
                   "sleep": slept_to - ended, "wake_up": woke - slept_to,
@@ -166,20 +184,28 @@ class Stall:
                   "reading_age": checked - read}
         ms = {name: round(max(v, 0.0) * 1e3, 3) for name, v in phases.items()}
         phase = max((n for n in STALL_PHASES if n != "sleep"), key=lambda n: ms[n])
-        return cls(held_ms=round((checked - pw) * 1e3, 3), limit_ms=round(limit_s * 1e3, 3),
-                   wake_late_ms=round(max(woke - deadline, 0.0) * 1e3, 3),
-                   **{f"{n}_ms": ms[n] for n in STALL_PHASES}, phase=phase)
+        stall = cls(held_ms=round((checked - pw) * 1e3, 3), limit_ms=round(limit_s * 1e3, 3),
+                    wake_late_ms=round(max(woke - deadline, 0.0) * 1e3, 3), sink_ms=ms["sink"],
+                    hook_ms=ms["hook"], bookkeeping_ms=ms["bookkeeping"], sleep_ms=ms["sleep"],
+                    wake_up_ms=ms["wake_up"], reference_ms=ms["reference"], read_ms=ms["read"],
+                    reading_age_ms=ms["reading_age"], phase=phase)
+        return replace(stall, **asdict(kernel)) if kernel is not None else stall
 
-    def report(self) -> dict[str, float | str]:
+    def report(self) -> dict[str, float | int | str | None]:
         """The ``timing.stall`` object of the finish report."""
         return asdict(self)
 
     def describe(self) -> str:
         """One line for the bridge's log."""
         parts = ", ".join(f"{n} {getattr(self, n + '_ms'):.1f}" for n in STALL_PHASES)
+        kernel = "" if self.window_ms is None else (
+            f"; in the {self.window_ms:.0f} ms around it the kernel counted {self.steal_ms:.0f}"
+            f" ms stolen by the hypervisor (all CPUs), {self.run_queue_wait_ms:.1f} ms of the "
+            f"control thread runnable but waiting, {self.cpu_ms:.1f} ms on the CPU, "
+            f"{self.major_faults} major faults, {self.involuntary_switches} preemptions")
         return (f"PW held {self.held_ms:.1f} ms (limit {self.limit_ms:g} ms), mostly in "
                 f"{self.phase}; woke {self.wake_late_ms:.1f} ms after the deadline; phases "
-                f"(ms): {parts}")
+                f"(ms): {parts}{kernel}")
 
 
 @dataclass(frozen=True)
@@ -216,12 +242,16 @@ class Runner:
     on_sample : optional hook after every sample (live view, tests); it runs inside the tick.
     pause_gc : collect garbage before the run and switch the automatic collector off during it
         (on by default; a simulated clock does not need it).
+    probe_kernel : sample the kernel's counters every :data:`PROBE_EVERY_S` for the account
+        of a stall (on by default; a simulated clock's stalls are not the kernel's).
     """
 
     def __init__(self, device: Device, clock: Clock, *, config: SafetyConfig | None = None,
                  signal: StopSignal | None = None, link: LinkMonitor | None = None,
-                 on_sample: SampleHook | None = None, pause_gc: bool = True) -> None:
+                 on_sample: SampleHook | None = None, pause_gc: bool = True,
+                 probe_kernel: bool = True) -> None:
         self.pause_gc = pause_gc
+        self.probe_kernel = probe_kernel
         self.device = device
         self.clock = clock
         self.config = config or SafetyConfig()
@@ -274,7 +304,11 @@ class Runner:
         cause: StopCause | None = None
         t = 0.0
         stall: Stall | None = None
-        counters = ThreadCounters.now()  # and again at a stall: what the kernel saw meanwhile
+        probe = KernelProbe() if self.probe_kernel else None
+        probe_every = max(1, round(PROBE_EVERY_S / ts))
+        # the last two samples: the older one starts a window that holds the commanding tick
+        older: ThreadCounters | None = probe.sample() if probe else None
+        newer = older
         # clock stamps of the tick that commanded the last PW (the hold rule counts from it)
         t_pw = t_sunk = t_hooked = t_end = 0.0
         t0 = clock.now()
@@ -306,11 +340,11 @@ class Runner:
                         sink.add(t, ref, angle, 0.0, extras())
                         n_recorded += 1
                     if cause is StopCause.DEADLINE_MISSED:
+                        kernel = (probe.sample().minus(older)
+                                  if probe is not None and older is not None else None)
                         stall = Stall.from_stamps(
                             self.config.max_pw_hold_s, deadline, t_pw, t_sunk, t_hooked,
-                            t_end, woke, t_ref, t_read, t_check)
-                        log.warning("run %s: %s", plan.run_id,
-                                    ThreadCounters.now().since(counters))
+                            t_end, woke, t_ref, t_read, t_check, kernel)
                     break
                 pw = stim.set_pw_us(program.tick(t, angle))
                 t_pw = clock.now()
@@ -334,8 +368,12 @@ class Runner:
             slot = math.floor((end - t0) / ts + 1e-9)
             missed = max(0, slot - k)
             missed_total += missed  # reported (timing), not a stop cause by itself
+            if probe is not None and k // probe_every != max(k + 1, slot) // probe_every:
+                older, newer = newer, probe.sample()
             k = max(k + 1, slot)
             t_end = clock.now()
+        if probe is not None:
+            probe.close()
         latency = None
         if cause in (StopCause.BROWSER_STOP, StopCause.BRIDGE_SHUTDOWN) and self.signal.received_at:
             latency = time.monotonic() - self.signal.received_at

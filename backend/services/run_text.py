@@ -82,9 +82,19 @@ def stall_text(timing: dict[str, Any] | None) -> str | None:
                 f"({stall[phase + '_ms']:.1f} ms). The control tick woke "
                 f"{stall['wake_late_ms']:.1f} ms after its deadline; the previous tick's work "
                 f"after its PW took {after_pw:.1f} ms, this tick's goniometer read "
-                f"{stall['read_ms']:.1f} ms.")
+                f"{stall['read_ms']:.1f} ms.{_kernel_words(stall)}")
     except (KeyError, TypeError, ValueError):
         return None
+
+
+def _kernel_words(stall: dict[str, Any]) -> str:
+    """What the bridge PC's kernel counted around the stall, when the bridge says it."""
+    if stall.get("window_ms") is None:
+        return ""
+    return (f" Meanwhile (a {stall['window_ms']:.0f} ms window) the bridge PC's hypervisor "
+            f"held back {stall['steal_ms']:.0f} ms of its CPUs' time, the control loop waited "
+            f"{stall['run_queue_wait_ms']:.0f} ms for a CPU and had {stall['major_faults']} "
+            "page faults from disk.")
 
 
 def stop_text(cause: str | None,

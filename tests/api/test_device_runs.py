@@ -364,7 +364,9 @@ def test_a_stall_account_reaches_the_clinician(world: World) -> None:
                    json=chunk_body(0.0, 200)).status_code == 201
     stall = {"held_ms": 155.0, "limit_ms": 100.0, "wake_late_ms": 0.0, "sink_ms": 0.01,
              "hook_ms": 0.0, "bookkeeping_ms": 0.01, "sleep_ms": 4.98, "wake_up_ms": 0.0,
-             "reference_ms": 0.0, "read_ms": 150.0, "reading_age_ms": 0.0, "phase": "read"}
+             "reference_ms": 0.0, "read_ms": 150.0, "reading_age_ms": 0.0, "phase": "read",
+             "window_ms": 410.0, "steal_ms": 0.0, "run_queue_wait_ms": 0.2, "cpu_ms": 3.1,
+             "major_faults": 0, "involuntary_switches": 1}
     finish = {"status": "stopped", "stop_cause": "deadline_missed", "stop_t_s": 1.0,
               "n_chunks": 1, "n_samples": 200,
               "timing": {"tick_p50_ms": 0.1, "tick_p99_ms": 0.5, "jitter_ms": 0.05,
@@ -375,6 +377,7 @@ def test_a_stall_account_reaches_the_clinician(world: World) -> None:
     detail = run["stop_detail"]
     assert "held 155 ms (limit 100 ms)" in detail and "reading the goniometer (150.0 ms)" in detail
     assert "woke 0.0 ms after its deadline" in detail
+    assert "hypervisor held back 0 ms" in detail and "0 page faults" in detail
     # an account that names no known phase is refused
     bad = {**finish, "timing": {**finish["timing"], "stall": {**stall, "phase": "elsewhere"}}}
     assert dev.post(f"/api/v1/device/runs/{rid}/finish", json=bad).status_code == 422
@@ -391,6 +394,7 @@ def test_stop_words_of_a_stall() -> None:
     assert words["detail"].startswith("The PW was held 180 ms (limit 100 ms), most of it in "
                                       "waking up for the next tick")
     assert "previous tick's work after its PW took 0.0 ms" in words["detail"]
+    assert "Meanwhile" not in words["detail"]  # a bridge that did not sample the kernel
     assert "detail" not in (stop_text("deadline_missed", {"tick_p99_ms": 0.3}) or {})
     assert "detail" not in (stop_text("angle_missing", {"stall": stall}) or {})
     assert stall_text({"stall": {"phase": "read"}}) is None  # an incomplete account: no words

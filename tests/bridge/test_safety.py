@@ -13,6 +13,7 @@ import pytest
 
 from bridge.clock import SimulatedClock
 from bridge.plan import RunPlan
+from bridge.realtime import KernelProbe
 from bridge.runner import STALL_PHASES, RunEnd, Stall
 from bridge.safety import (
     GuardedStimulator,
@@ -223,6 +224,9 @@ def assert_held_too_long(outcome: RunEnd, phase: str, phase_ms: float) -> Stall:
     # the report and the log line carry it
     assert finish_report(outcome, 1)["timing"]["stall"] == stall.report()
     assert f"mostly in {phase}" in stall.describe()
+    if KernelProbe().available:  # Linux: the kernel's counters around the stall come along
+        assert stall.window_ms is not None and stall.steal_ms is not None
+        assert "stolen by the hypervisor" in stall.describe()
     return stall
 
 
