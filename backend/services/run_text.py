@@ -87,14 +87,28 @@ def stall_text(timing: dict[str, Any] | None) -> str | None:
         return None
 
 
+def host_froze(stall: dict[str, Any] | None) -> bool:
+    """Whether a stall's account shows the bridge's machine stopped by its hypervisor: the
+    steal time counted around the stall covers most of the held PW (steal is counted over all
+    virtual CPUs, in 10 ms steps; a machine running normally steals a few ms in that window).
+    """
+    if not stall or stall.get("steal_ms") is None:
+        return False
+    return bool(stall["steal_ms"] >= 0.8 * stall["held_ms"] - 20.0)
+
+
 def _kernel_words(stall: dict[str, Any]) -> str:
     """What the bridge PC's kernel counted around the stall, when the bridge says it."""
     if stall.get("window_ms") is None:
         return ""
-    return (f" Meanwhile (a {stall['window_ms']:.0f} ms window) the bridge PC's hypervisor "
-            f"held back {stall['steal_ms']:.0f} ms of its CPUs' time, the control loop waited "
-            f"{stall['run_queue_wait_ms']:.0f} ms for a CPU and had {stall['major_faults']} "
-            "page faults from disk.")
+    words = (f" Meanwhile (a {stall['window_ms']:.0f} ms window) the bridge PC's hypervisor "
+             f"held back {stall['steal_ms']:.0f} ms of its CPUs' time, the control loop waited "
+             f"{stall['run_queue_wait_ms']:.0f} ms for a CPU and had {stall['major_faults']} "
+             "page faults from disk.")
+    if host_froze(stall):
+        words += (" The bridge runs in a virtual machine that its host stopped for that long: "
+                  "nothing on the bridge can prevent it; run the bridge on a PC of its own.")
+    return words
 
 
 def stop_text(cause: str | None,

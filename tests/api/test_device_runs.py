@@ -398,3 +398,18 @@ def test_stop_words_of_a_stall() -> None:
     assert "detail" not in (stop_text("deadline_missed", {"tick_p99_ms": 0.3}) or {})
     assert "detail" not in (stop_text("angle_missing", {"stall": stall}) or {})
     assert stall_text({"stall": {"phase": "read"}}) is None  # an incomplete account: no words
+
+
+def test_a_stall_of_the_whole_machine_is_named_as_the_hosts() -> None:
+    from backend.services.run_text import host_froze, stall_text
+
+    stall = {"held_ms": 130.0, "limit_ms": 100.0, "wake_late_ms": 125.0, "sink_ms": 0.02,
+             "hook_ms": 0.0, "bookkeeping_ms": 0.01, "sleep_ms": 4.8, "wake_up_ms": 125.0,
+             "reference_ms": 0.01, "read_ms": 0.05, "reading_age_ms": 0.0, "phase": "wake_up",
+             "window_ms": 520.0, "steal_ms": 250.0, "run_queue_wait_ms": 0.1, "cpu_ms": 9.0,
+             "major_faults": 0, "involuntary_switches": 0}
+    assert host_froze(stall)
+    assert "its host stopped for that long" in (stall_text({"stall": stall}) or "")
+    calm = {**stall, "steal_ms": 10.0}  # the same stall on a machine its host let run
+    assert not host_froze(calm) and not host_froze({**stall, "steal_ms": None})
+    assert "host stopped" not in (stall_text({"stall": calm}) or "")

@@ -4,6 +4,14 @@ A healthy simulated bridge as `nmes demo` starts it (default safety rules, SCHED
 system allows it), two CPU-burning processes beside this tier's other load, and two 60 s
 controlled runs started from the browser: both must complete. The old rule (5 missed deadlines
 within 1 s) stopped 4 of 5 such runs on a loaded 2-core PC.
+
+On a virtual machine whose host caps its CPU time, the host stops every virtual CPU at once
+when the machine is over its share (ftrace on this test's VM: the timers of both CPUs fire
+together 10-20 ms late, in step with the steal counters of /proc/stat, and under steady
+overload once every 100 ms at the same phase). A stop then is the hold rule doing its job (the
+PW really stood that long), not a fault of the bridge: a run that stopped with
+``deadline_missed`` while the stall's account shows the steal time covering the held PW makes
+the test an expected failure that says so; any other stop fails it (issue 13, Outcome 4).
 """
 
 from __future__ import annotations
@@ -16,6 +24,7 @@ from typing import Any
 
 import pytest
 
+from backend.services.run_text import host_froze
 from tests.browser.stack import (
     Stack,
     api_client,
@@ -48,13 +57,6 @@ def cpu_load(processes: Processes) -> list[subprocess.Popen[bytes]]:
             for i in range(BURNERS)]
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "issue 13, Outcome 4 is open again: in the fresh-clone CI run of 2026-12-22 and in three "
-    "runs here the same day (main at 015d2c3 and at dd9aaf9, which changed nothing in the "
-    "bridge) one of the two runs stopped with deadline_missed (a PW held > 100 ms, no missed "
-    "tick counted before it) although the control loop ran under SCHED_FIFO with a tick p99 "
-    "of 0.2-0.3 ms; locking the process's memory (mlockall) did not prevent it. Not "
-    "explained; the test stays in make test and reports XPASS when it holds"))
 def test_two_60_s_runs_complete_while_the_machine_is_loaded(stack: Stack, cpu_load: Any) -> None:
     _, sid = controlled_session(stack, code="LOAD1", condition="healthy")
     client = api_client(stack, "clin_a")
@@ -75,13 +77,20 @@ def test_two_60_s_runs_complete_while_the_machine_is_loaded(stack: Stack, cpu_lo
             ran.append(runs[-1])
         browser.close()
     assert all(p.poll() is None for p in cpu_load), "the load ended before the runs"
+    frozen = []
     for run in ran:
         timing = run["timing"] or {}
         print(f"run {run['id']}: {run['status']} ({run['stop_cause']}), "
               f"{run['n_samples']} samples, missed deadlines {timing.get('missed_deadlines')}, "
-              f"jitter p99 {timing.get('jitter_ms')} ms")
+              f"jitter p99 {timing.get('jitter_ms')} ms; {run['stop_detail'] or ''}")
         assert run["duration_s"] == 60.0
+        if run["stop_cause"] == "deadline_missed" and host_froze(timing.get("stall")):
+            frozen.append(run)  # the hypervisor stopped the machine, not the bridge its loop
+            continue
         assert run["status"] == "completed" and run["complete"], run
     sched = [line for line in stack.log("bridge").splitlines() if "real-time scheduling" in line]
     assert sched, "the bridge does not say whether it runs under SCHED_FIFO"
     print(sched[0])
+    if frozen:
+        pytest.xfail("the host of this virtual machine stopped it while the PW was held: "
+                     + " / ".join(str(r["stop_detail"]) for r in frozen))
