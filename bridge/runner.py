@@ -142,8 +142,8 @@ class Stall:
         program's reference, the goniometer read, the reading's age.
     phase : the phase that took longest, the planned sleep left out.
     window_ms, steal_ms, run_queue_wait_ms, cpu_ms, major_faults, involuntary_switches : what
-        the kernel counted in a window that holds the stall (from the loop's last sample of
-        :class:`~bridge.realtime.ThreadCounters`, at most :data:`PROBE_EVERY_S` before the
+        the kernel counted in a window that holds the stall (from the loop's sample of
+        :class:`~bridge.realtime.ThreadCounters` one to two :data:`PROBE_EVERY_S` before the
         commanding tick, to the check): the machine's steal time (the hypervisor ran
         something else on its virtual CPUs), the control thread's time runnable but waiting,
         its CPU time, major faults and preemptions. None where the kernel does not say.

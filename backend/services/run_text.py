@@ -60,7 +60,7 @@ STALL_PHASES: dict[str, str] = {
     "hook": "the bridge's per-sample hook (live view)",
     "bookkeeping": "the control loop's own bookkeeping",
     "sleep": "the wait for the next tick",
-    "wake_up": "waking up for the next tick (the bridge PC ran something else first)",
+    "wake_up": "waking up for the next tick (the loop ran again only late after its sleep)",
     "reference": "computing the reference",
     "read": "reading the goniometer",
     "reading_age": "asking the goniometer how old its reading was",
