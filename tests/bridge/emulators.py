@@ -56,11 +56,20 @@ def device_frame(number: int, command: int, params: bytes = b"") -> bytes:
 
 def open_pty() -> tuple[int, str]:
     """A raw pseudo-terminal: (master fd, slave path)."""
-    master, slave = os.openpty()
-    tty.setraw(slave)
-    path = os.ttyname(slave)
+    master, slave, path = open_pty_held()
     os.close(slave)  # the adapter opens it by name, as a real port
     return master, path
+
+
+def open_pty_held() -> tuple[int, int, str]:
+    """A raw pseudo-terminal whose slave side stays open: (master fd, slave fd, slave path).
+
+    A device that is always there: while the emulator holds the slave side, its master never
+    reads as hung up between the adapter's opens and closes of the port by name.
+    """
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    return master, slave, os.ttyname(slave)
 
 
 @dataclass
@@ -99,7 +108,7 @@ class RehaStim2Emulator:
     """command -> a negative result code its next occurrence is answered with (once)."""
 
     def __post_init__(self) -> None:
-        self.master, self.port = open_pty()
+        self.master, self._slave, self.port = open_pty_held()
         self.connected = False
         self._expect_number: int | None = None
         self._last_cmd_s = time.monotonic()
@@ -134,6 +143,7 @@ class RehaStim2Emulator:
         """Stop the emulator thread and close the master side."""
         self._closing.set()
         self._thread.join(2.0)
+        os.close(self._slave)
         os.close(self.master)
 
     # ------------------------------------------------------------------------- device
