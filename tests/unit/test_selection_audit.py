@@ -6,13 +6,14 @@ from __future__ import annotations
 import importlib.util
 import json
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 
 from tests.support import REPO_ROOT
 
 
-def _audit():  # type: ignore[no-untyped-def]
+def _audit() -> ModuleType:
     spec = importlib.util.spec_from_file_location(
         "selection_audit", REPO_ROOT / "tools" / "selection_audit.py")
     assert spec is not None and spec.loader is not None
