@@ -19,9 +19,6 @@ from tests.support.processes import Processes
 
 pytest.importorskip("serial")
 
-CONNECT_TIMEOUT_S = 30.0
-"""How long a test waits for the emulator's Init (generous: the machine is shared)."""
-
 
 def wait_for(condition: Callable[[], bool], timeout_s: float = 5.0) -> bool:
     """Poll ``condition`` until it holds (the machine is shared: generous, never asserted)."""
@@ -42,10 +39,7 @@ def emulator() -> Iterator[RehaStim2Emulator]:
 
 @pytest.fixture
 def stim(emulator: RehaStim2Emulator) -> Iterator[RehaStim2Stimulator]:
-    # the handshake's 5 s default is for a device on a desk; on this shared machine a test
-    # process can be starved for seconds while a study trains beside it (CI, 2026-12-22)
-    s = RehaStim2Stimulator(emulator.port, max_pw_us=400.0, max_current_ma=100.0,
-                            connect_timeout_s=CONNECT_TIMEOUT_S)
+    s = RehaStim2Stimulator(emulator.port, max_pw_us=400.0, max_current_ma=100.0)
     yield s
     s.close()
 
@@ -220,7 +214,7 @@ def test_a_killed_bridge_stops_stimulating_by_the_devices_watchdog(
         emulator: RehaStim2Emulator, processes: Processes) -> None:
     code = ("import sys, time\n"
             "from bridge.devices.rehastim import RehaStim2Stimulator\n"
-            f"s = RehaStim2Stimulator(sys.argv[1], connect_timeout_s={CONNECT_TIMEOUT_S})\n"
+            "s = RehaStim2Stimulator(sys.argv[1])\n"
             "s.set_pw_us(0); s.set_current_ma(60); s.set_frequency_hz(30)\n"
             "s.set_pw_us(200)\n"
             "print('stimulating', flush=True)\n"
