@@ -8,7 +8,8 @@ and nothing is changed: the device API's calls are idempotent and the bridge ret
 A slot is given back when the answer starts (a live stream gives it back when its first
 bytes go out) or when a long poll starts to wait (:func:`release_slot`): a waiting poll holds
 neither a slot nor a database connection. The long polls' database reads while they wait
-share ``POLL_READ_SLOTS`` slots of their own (:class:`PollReads`).
+share ``POLL_READ_SLOTS`` slots of their own (:class:`PollReads`); their periodic re-reads of
+the same kind, made at the same instants, go to the database as one (:class:`BatchedReads`).
 
 The database pool is sized from these numbers (``backend.settings.Settings.db_pool_size``):
 every admitted request can have its connection at once, so a request never waits for the pool
@@ -21,8 +22,9 @@ import asyncio
 import collections
 import contextlib
 import json
+import weakref
 from collections.abc import Awaitable, Callable, MutableMapping
-from typing import Any, TypeVar
+from typing import Any, Generic, TypeVar
 
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
@@ -36,6 +38,7 @@ Receive = Callable[[], Awaitable[Message]]
 Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 T = TypeVar("T")
+V = TypeVar("V")
 
 RETRY_AFTER_S = 1
 """The ``Retry-After`` of a shed request (s): about the time a line of requests takes."""
@@ -172,3 +175,69 @@ class PollReads:
         """``fn(*args)`` in the thread pool, once a slot is free."""
         async with self._slots:
             return await run_in_threadpool(fn, *args)
+
+
+BATCH_WINDOW_S = 0.005
+"""How long a batch waits for more reads after its first (s): polls woken by the same timer
+tick resume a few event-loop turns apart."""
+
+
+class BatchedReads(Generic[V]):
+    """Reads of one kind by key (e.g. a run's stop state), gathered for :data:`BATCH_WINDOW_S`
+    and made as one call of ``read_many(keys)`` in a :class:`PollReads` slot.
+
+    The long polls of a process re-read their runs at the same instants (the safety check):
+    one query a second for all of them instead of one per poll, which at 100 devices cost as
+    much as their chunk uploads. Used from the event loop only.
+
+    Parameters
+    ----------
+    read_many : the values of the keys that exist (run in the thread pool).
+    poll_reads : the slots the batch's read takes.
+    missing : the exception a read of a key that ``read_many`` left out raises.
+    """
+
+    def __init__(self, read_many: Callable[[list[int]], dict[int, V]], poll_reads: PollReads,
+                 missing: Callable[[int], Exception]) -> None:
+        self._read_many, self._poll_reads, self._missing = read_many, poll_reads, missing
+        # per event loop: a server has one, but a test client may run a loop per request
+        self._waiting: weakref.WeakKeyDictionary[
+            asyncio.AbstractEventLoop, dict[int, list[asyncio.Future[V]]]] = (
+                weakref.WeakKeyDictionary())
+        self._tasks: set[asyncio.Task[None]] = set()
+        self.batches = 0
+        """Batches read so far (for tests and metrics)."""
+
+    async def read(self, key: int) -> V:
+        """The value of ``key``, read in the next batch."""
+        loop = asyncio.get_running_loop()
+        answer: asyncio.Future[V] = loop.create_future()
+        waiting = self._waiting.get(loop)
+        if waiting is None:  # the first read of a batch starts it
+            waiting = self._waiting[loop] = {}
+            task = loop.create_task(self._read_batch(loop))
+            self._tasks.add(task)  # held until done: the loop keeps only a weak reference
+            task.add_done_callback(self._tasks.discard)
+        waiting.setdefault(key, []).append(answer)
+        return await answer
+
+    async def _read_batch(self, loop: asyncio.AbstractEventLoop) -> None:
+        await asyncio.sleep(BATCH_WINDOW_S)
+        batch = self._waiting.pop(loop)
+        self.batches += 1
+        try:
+            found = await self._poll_reads.run(self._read_many, list(batch))
+        except Exception as exc:  # every reader gets the error, as a read of its own would
+            for answers in batch.values():
+                for answer in answers:
+                    if not answer.done():
+                        answer.set_exception(exc)
+            return
+        for key, answers in batch.items():
+            for answer in answers:
+                if answer.done():  # its poll was cancelled (the client went away)
+                    continue
+                if key in found:
+                    answer.set_result(found[key])
+                else:
+                    answer.set_exception(self._missing(key))

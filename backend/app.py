@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
 from contextlib import asynccontextmanager
+from functools import partial
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -16,9 +17,9 @@ from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from backend import audit, job_queue
-from backend.admission import RETRY_AFTER_S, Admission, LoadShedding, PollReads
+from backend.admission import RETRY_AFTER_S, Admission, BatchedReads, LoadShedding, PollReads
 from backend.db import make_engine, make_sessionmaker
-from backend.errors import DomainError, validation_detail, validation_errors
+from backend.errors import DomainError, NotFoundError, validation_detail, validation_errors
 from backend.live import make_hub
 from backend.notify import NotifyingHub, make_notifier
 from backend.routers import (
@@ -198,6 +199,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.live, app.state.notifier = hub, hub.notifier
     app.state.open_polls = {}  # device id -> long polls open in this process
     app.state.poll_reads = PollReads()
+    app.state.stop_reads = BatchedReads(
+        partial(device.read_stop_commands, factory), app.state.poll_reads,
+        missing=lambda run_id: NotFoundError(f"run {run_id} does not exist"))
     # routes are matched in this order, one by one: the device API (2 chunk PUTs a second per
     # device) right after the health checks; no other router has a path under /api/v1/device
     for module in (health, device, auth, admin, patients, sessions_router, runs, modeling,

@@ -15,7 +15,8 @@ chunk's first attempt to its 2xx, retries included), the 503 answers, the longes
 went without a 2xx answer (the bridge's default ``link_lost_s`` is 3 s), the devices above 3 s,
 and whether every recording is complete (``completed`` with all its samples). Targets for 100
 real-time devices: PUT p99 <= 250 ms, no device without a 2xx for 3 s, every recording
-complete. The client runs on the same machine (one asyncio process): wall-clock, noisy.
+complete. The client runs on the same machine (one asyncio process, plain HTTP/1.1 on
+connections of each device's own: :class:`Link`): wall-clock, noisy.
 """
 
 from __future__ import annotations
@@ -62,6 +63,82 @@ class DeviceStats:
         self.last_ok = now
 
 
+@dataclass
+class Answer:
+    """One HTTP answer: status, headers (lower-case names) and body."""
+
+    status_code: int
+    headers: dict[str, str]
+    body: bytes
+
+    def json(self) -> Any:
+        """The body as JSON."""
+        return json.loads(self.body)
+
+
+class Link:
+    """One keep-alive HTTP/1.1 connection of a device, used by one task at a time.
+
+    The bench's devices share the server's two cores with it, so their client must cost little:
+    httpx cost about 3 ms of CPU per request here (and, with one pool for all devices, grew
+    with the number of connections), about as much as the server's PUT. This speaks plain
+    HTTP/1.1 over asyncio streams, as a device's firmware would: a request, then an answer
+    read by its ``Content-Length`` (or chunked). A connection the server closed is reopened and
+    the request sent again, which only the idempotent device API allows.
+    """
+
+    def __init__(self, host: str, port: int, timeout_s: float = 60.0) -> None:
+        self.host, self.port, self.timeout_s = host, port, timeout_s
+        self._streams: tuple[asyncio.StreamReader, asyncio.StreamWriter] | None = None
+
+    async def request(self, method: str, path: str, headers: dict[str, str],
+                      body: bytes = b"") -> Answer:
+        """Send one request and read its answer (``TimeoutError``/``OSError`` on failure)."""
+        head = [f"{method} {path} HTTP/1.1", f"Host: {self.host}:{self.port}",
+                f"Content-Length: {len(body)}", *(f"{k}: {v}" for k, v in headers.items())]
+        data = ("\r\n".join(head) + "\r\n\r\n").encode() + body
+        for attempt in (0, 1):
+            reused = self._streams is not None
+            try:
+                return await asyncio.wait_for(self._exchange(data), self.timeout_s)
+            except (ConnectionError, asyncio.IncompleteReadError):
+                self.close()
+                if attempt or not reused:  # a fresh connection failed: a real error
+                    raise
+        raise AssertionError("unreachable")
+
+    async def _exchange(self, data: bytes) -> Answer:
+        if self._streams is None:
+            self._streams = await asyncio.open_connection(self.host, self.port)
+        reader, writer = self._streams
+        writer.write(data)
+        await writer.drain()
+        status_line = await reader.readuntil(b"\r\n")
+        if not status_line:
+            raise ConnectionResetError("closed by the server")
+        status = int(status_line.split(b" ", 2)[1])
+        headers: dict[str, str] = {}
+        while (line := await reader.readuntil(b"\r\n")) != b"\r\n":
+            name, _, value = line.decode("latin-1").partition(":")
+            headers[name.strip().lower()] = value.strip()
+        if headers.get("transfer-encoding") == "chunked":
+            body = b""
+            while size := int((await reader.readuntil(b"\r\n")).strip(), 16):
+                body += (await reader.readexactly(size + 2))[:-2]
+            await reader.readuntil(b"\r\n")
+        else:
+            body = await reader.readexactly(int(headers.get("content-length", "0")))
+        if headers.get("connection") == "close":
+            self.close()
+        return Answer(status, headers, body)
+
+    def close(self) -> None:
+        """Drop the connection (the next request opens a new one)."""
+        if self._streams is not None:
+            self._streams[1].close()
+            self._streams = None
+
+
 def chunk_bodies(n_chunks: int) -> list[bytes]:
     """The JSON bodies of chunks 0..n-1 (the same for every device)."""
     per = int(CHUNK_S * RATE_HZ)
@@ -106,17 +183,19 @@ def setup(url: str, n_devices: int, run_s: float) -> list[tuple[str, int]]:
     return out
 
 
-async def _device(client: Any, token: str, run_id: int, bodies: list[bytes], start: float,
-                  fast: bool, stats: DeviceStats) -> None:
+async def _device(address: tuple[str, int], token: str, run_id: int, bodies: list[bytes],
+                  start: float, fast: bool, stats: DeviceStats) -> None:
     headers = {"Authorization": f"Bearer {token}", "Content-Type": "application/json"}
     base = f"/api/v1/device/runs/{run_id}"
     done = asyncio.Event()
+    # a connection per concurrent use, as a bridge: the long poll, the heartbeat, the uploads
+    poll_link, beat_link, put_link = (Link(*address) for _ in range(3))
 
     async def poll() -> None:
         while not done.is_set():
             try:
-                r = await client.get(base + "/commands", params={"wait_s": POLL_WAIT_S},
-                                     headers=headers)
+                r = await poll_link.request("GET", f"{base}/commands?wait_s={POLL_WAIT_S:g}",
+                                            headers)
                 if r.status_code == 200:
                     stats.ok()
                     if r.json()["stop"]:
@@ -130,11 +209,11 @@ async def _device(client: Any, token: str, run_id: int, bodies: list[bytes], sta
                 await asyncio.sleep(0.2)
 
     async def heartbeat() -> None:
+        beat = json.dumps({"state": "running", "run_id": run_id}).encode()
         while not done.is_set():
             await asyncio.sleep(HEARTBEAT_S)
             try:
-                r = await client.post("/api/v1/device/heartbeat", headers=headers,
-                                      json={"state": "running", "run_id": run_id})
+                r = await beat_link.request("POST", "/api/v1/device/heartbeat", headers, beat)
                 if r.status_code == 200:
                     stats.ok()
             except Exception as exc:
@@ -143,35 +222,44 @@ async def _device(client: Any, token: str, run_id: int, bodies: list[bytes], sta
     await asyncio.sleep(max(0.0, start - time.monotonic()))
     stats.last_ok = time.monotonic()
     tasks = [asyncio.create_task(poll()), asyncio.create_task(heartbeat())]
-    for seq, body in enumerate(bodies):
-        if not fast:
-            await asyncio.sleep(max(0.0, start + (seq + 1) * CHUNK_S - time.monotonic()))
-        await _upload(client, f"{base}/chunks/{seq}", body, headers, stats)
-    n = len(bodies)
-    report = {"status": "completed", "n_chunks": n, "n_samples": n * int(CHUNK_S * RATE_HZ)}
+    try:
+        for seq, body in enumerate(bodies):
+            if not fast:
+                await asyncio.sleep(max(0.0, start + (seq + 1) * CHUNK_S - time.monotonic()))
+            await _upload(put_link, f"{base}/chunks/{seq}", body, headers, stats)
+        await _finish(put_link, base, len(bodies), headers, stats)
+    finally:
+        done.set()
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        for link in (poll_link, beat_link, put_link):
+            link.close()
+
+
+async def _finish(link: Link, base: str, n_chunks: int, headers: dict[str, str],
+                  stats: DeviceStats) -> None:
+    report = json.dumps({"status": "completed", "n_chunks": n_chunks,
+                         "n_samples": n_chunks * int(CHUNK_S * RATE_HZ)}).encode()
     for _ in range(20):
         try:
-            r = await client.post(base + "/finish", json=report, headers=headers)
+            r = await link.request("POST", base + "/finish", headers, report)
             if r.status_code == 200:
                 stats.ok()
-                break
+                return
             stats.errors.append(f"finish {r.status_code}")
         except Exception as exc:
             stats.errors.append(f"finish {type(exc).__name__}")
         await asyncio.sleep(0.2)
-    done.set()
-    for task in tasks:
-        task.cancel()
-    await asyncio.gather(*tasks, return_exceptions=True)
 
 
-async def _upload(client: Any, path: str, body: bytes, headers: dict[str, str],
+async def _upload(link: Link, path: str, body: bytes, headers: dict[str, str],
                   stats: DeviceStats) -> None:
     first = time.perf_counter()
     for _ in range(50):
         t0 = time.perf_counter()
         try:
-            r = await client.put(path, content=body, headers=headers)
+            r = await link.request("PUT", path, headers, body)
         except Exception as exc:  # retried blindly: uploads are idempotent
             stats.errors.append(f"put {type(exc).__name__}")
             await asyncio.sleep(0.1)
@@ -197,25 +285,21 @@ def _retry_delay_s(r: Any, default_s: float) -> float:
         return default_s
 
 
-async def simulate(base_url: str, devices: list[tuple[str, int]], run_s: float,
+async def simulate(host: str, port: int, devices: list[tuple[str, int]], run_s: float,
                    fast: bool) -> tuple[list[DeviceStats], float]:
-    """Drive every device at once; their stats and the wall time (s)."""
-    import httpx
-
+    """Drive every device at once, each on connections of its own; their stats and the wall
+    time (s)."""
     bodies = chunk_bodies(int(run_s / CHUNK_S))
-    limits = httpx.Limits(max_connections=3 * len(devices) + 10,
-                          max_keepalive_connections=3 * len(devices) + 10)
     rng = random.Random(1)
     stats = [DeviceStats() for _ in devices]
-    async with httpx.AsyncClient(base_url=base_url, limits=limits, timeout=60) as client:
-        t0 = time.monotonic() + 1.0
-        tasks = [asyncio.create_task(
-            _device(client, token, rid, bodies, t0 + rng.uniform(0, CHUNK_S), fast, s))
-            for (token, rid), s in zip(devices, stats, strict=True)]
-        _, late = await asyncio.wait(tasks, timeout=bound_s(run_s))
-        for task in late:  # an overloaded server: stop and report what was seen
-            task.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
+    t0 = time.monotonic() + 1.0
+    tasks = [asyncio.create_task(
+        _device((host, port), token, rid, bodies, t0 + rng.uniform(0, CHUNK_S), fast, s))
+        for (token, rid), s in zip(devices, stats, strict=True)]
+    _, late = await asyncio.wait(tasks, timeout=bound_s(run_s))
+    for task in late:  # an overloaded server: stop and report what was seen
+        task.cancel()
+    await asyncio.gather(*tasks, return_exceptions=True)
     end = time.monotonic()
     for st in stats:  # the silence at the end counts too
         st.max_gap_s = max(st.max_gap_s, end - st.last_ok) if late else st.max_gap_s
@@ -263,8 +347,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         proc = start_server(url, port, args.workers, redis_url=redis_url)
         try:
             load_before = os.getloadavg()
-            stats, wall_s = asyncio.run(simulate(f"http://127.0.0.1:{port}", devices, run_s,
-                                                 args.fast))
+            stats, wall_s = asyncio.run(simulate("127.0.0.1", port, devices, run_s, args.fast))
             load_after = os.getloadavg()
         finally:
             stop_server(proc)

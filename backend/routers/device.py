@@ -5,11 +5,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Annotated, Any
 
 from fastapi import APIRouter, BackgroundTasks, Path, Query, Request, Response
 from sqlalchemy import func, select
+from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from backend import audit
@@ -212,9 +213,18 @@ def _renew_and_close(db: DbSession, run: Run) -> None:
     db.close()
 
 
-def _command(request: Request, run_id: int) -> dict[str, Any]:
-    with request.app.state.sessionmaker() as db:
-        return runs.stop_command(runs.get_run(db, run_id=run_id))
+def read_stop_commands(sessionmaker: Callable[[], Session],
+                       run_ids: list[int]) -> dict[int, dict[str, Any]]:
+    """What the commands polls of ``run_ids`` answer now, in one query (``app.state.stop_reads``
+    batches the waiting polls' reads)."""
+    with sessionmaker() as db:
+        return runs.stop_commands(db, run_ids=run_ids)
+
+
+def _until_safety_check_s() -> float:
+    """Time to the process's next safety check (s): every waiting poll wakes at the same
+    instants, so that their re-reads go to the database as one query."""
+    return SAFETY_CHECK_S - time.monotonic() % SAFETY_CHECK_S
 
 
 @router.get("/runs/{run_id}/commands", response_model=CommandOut,
@@ -232,11 +242,11 @@ async def commands(run: DeviceRunDep, principal: DevicePrincipal, db: DbSession,
         async with request.app.state.notifier.listen(run_topic(run_id)) as woke:
             while True:
                 woke.clear()  # before the read: a notification during it wakes the next wait
-                command = await request.app.state.poll_reads.run(_command, request, run_id)
+                command = await request.app.state.stop_reads.read(run_id)
                 remaining = deadline - time.monotonic()
                 if command["stop"] or remaining <= 0:
                     if command["stop"]:  # the page learns at once that the device has the stop
                         request.app.state.live.publish(run_id, {
                             "type": "stop_delivered", "stop_cause": command["cause"]})
                     return CommandOut(**command)
-                await _sleep_until(woke, min(remaining, SAFETY_CHECK_S))
+                await _sleep_until(woke, min(remaining, _until_safety_check_s()))

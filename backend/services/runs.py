@@ -592,8 +592,19 @@ def compute_metrics(db: Session, *, run: Run) -> dict[str, Any]:
     return out
 
 
-def stop_command(run: Run) -> dict[str, Any]:
-    """What the commands long poll answers."""
+_STOP_STATE = select(Run.id, Run.status, Run.stop_requested_at, Run.stop_request_cause,
+                     Run.stop_cause, Run.finished_at)
+
+
+def stop_commands(db: Session, *, run_ids: Sequence[int]) -> dict[int, dict[str, Any]]:
+    """:func:`stop_command` of many runs in one query (the waiting long polls of a process);
+    a run that does not exist is left out."""
+    rows = db.execute(_STOP_STATE.where(Run.id.in_(run_ids))).all()
+    return {row.id: stop_command(row) for row in rows}
+
+
+def stop_command(run: Run | Row[Any] | Any) -> dict[str, Any]:
+    """What the commands long poll answers (of a run, or a row of :data:`_STOP_STATE`)."""
     if run.stop_requested_at is not None:
         return {"stop": True, "cause": run.stop_request_cause,
                 "requested_at": run.stop_requested_at}

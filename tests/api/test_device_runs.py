@@ -13,6 +13,7 @@ from sqlalchemy.orm import Session
 
 from backend.models import Run, RunChunk
 from backend.routers import device as device_router
+from backend.services import runs as runs_service
 from tests.api.world import World, chunk_body, claim_and_start
 
 
@@ -307,15 +308,15 @@ def test_browser_stop_reaches_the_long_poll_quickly(world: World,
     assert idle.json() == {"stop": False, "cause": None, "requested_at": None}
     result: dict[str, Any] = {}
     waiting = threading.Event()
-    command = device_router._command
+    read = runs_service.stop_commands
 
-    def observed_command(*args: Any) -> Any:
-        answer = command(*args)
-        if not answer["stop"]:
+    def observed_read(*args: Any, **kwargs: Any) -> Any:
+        answer = read(*args, **kwargs)
+        if rid in answer and not answer[rid]["stop"]:
             waiting.set()  # the poll saw no stop and waits: now stop
         return answer
 
-    monkeypatch.setattr(device_router, "_command", observed_command)
+    monkeypatch.setattr(runs_service, "stop_commands", observed_read)
 
     def poll() -> None:
         result["r"] = dev.get(f"/api/v1/device/runs/{rid}/commands",
