@@ -48,7 +48,7 @@ _RELEASE = "nmes_release_slot"
 
 
 class Admission:
-    """``max_requests`` slots, a first-come-first-served line of at most as many waiters.
+    """``max_requests`` slots, a first-come-first-served line of at most ``max_line`` waiters.
 
     Used from the event loop only (not thread-safe, needs no lock).
 
@@ -56,11 +56,13 @@ class Admission:
     ----------
     max_requests : requests handled at once.
     queue_s : the longest wait in line for a slot (s); 0: no line, shed at once.
+    max_line : the longest line (default: as many as the slots).
     """
 
-    def __init__(self, max_requests: int, queue_s: float) -> None:
+    def __init__(self, max_requests: int, queue_s: float, max_line: int | None = None) -> None:
         self.max_requests = max_requests
         self.queue_s = queue_s
+        self.max_line = max_requests if max_line is None else max_line
         self.in_flight = 0
         self._line: collections.deque[asyncio.Future[None]] = collections.deque()
 
@@ -74,7 +76,7 @@ class Admission:
         if self.in_flight < self.max_requests and not self.waiting:
             self.in_flight += 1
             return True
-        if self.queue_s <= 0 or self.waiting >= self.max_requests:
+        if self.queue_s <= 0 or self.waiting >= self.max_line:
             return False
         slot: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         self._line.append(slot)

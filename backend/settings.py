@@ -25,6 +25,10 @@ own development default and placeholders of tutorials and compose files."""
 
 POLL_READ_SLOTS = 4
 """Database reads that the waiting long polls of one API process make at once."""
+REQUEST_LINE_PER_SLOT = 5
+"""The default line of requests waiting for a slot, per slot. The wait in line is bounded in
+time (``NMES_REQUEST_QUEUE_S``) anyway; a line only as long as the slots shed the bursts of
+100 chairs' uploads (2 a second each) that the slots would have served within the wait."""
 POOL_RESERVE = POLL_READ_SLOTS + 2
 """Connections a process needs beside its admitted requests': the waiting long polls' reads,
 the run sweeper and a refusal's audit entry (written in a transaction of its own)."""
@@ -97,6 +101,9 @@ class Settings(BaseSettings):
     beyond, a request waits in line up to ``request_queue_s``, then gets 503 + Retry-After."""
     request_queue_s: float = Field(default=1.0, ge=0, le=30, alias="NMES_REQUEST_QUEUE_S")
     """The longest wait in line for a request slot (s); 0: shed at once."""
+    request_line: int = Field(default=0, ge=0, le=5000, alias="NMES_REQUEST_LINE")
+    """The longest line of requests waiting for a slot; 0 (default): ``REQUEST_LINE_PER_SLOT``
+    times ``max_requests``. Beyond it a request is shed at once."""
     db_pool_size: int = Field(default=0, ge=0, alias="NMES_DB_POOL_SIZE")
     """Database connections kept by one API process; 0 (default): ``max_requests`` +
     :data:`POOL_RESERVE`, the fewest with which no admitted request waits for one."""

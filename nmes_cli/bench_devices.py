@@ -8,7 +8,8 @@ loopback. Each device is a running run of its own (its own token) driven as the 
 run, a chunk of 0.5 s at 200 Hz (100 samples, 4 columns) every 0.5 s of wall time (real-time
 pace; ``--fast``: the next chunk as soon as the last is answered), retries of 5xx / 429 /
 network errors (after ``Retry-After`` when the answer has one, as the bridge), then its finish
-report. Devices start spread over one chunk period.
+report. Devices start spread over one chunk period, their heartbeats over one heartbeat
+period (a bridge's heartbeat has its own clock, not its run's).
 
 Measured: PUT latency (p50, p99, max, of the answered attempts; ``delivery_p99_ms`` from a
 chunk's first attempt to its 2xx, retries included), the 503 answers, the longest time any device
@@ -46,6 +47,8 @@ class DeviceStats:
     """What one simulated device saw."""
 
     put_ms: list[float] = field(default_factory=list)
+    finish_ms: list[float] = field(default_factory=list)
+    """Latency of the answered finish reports."""
     delivery_ms: list[float] = field(default_factory=list)
     """From a chunk's first attempt to its 2xx, retries (and their waits) included."""
     shed: int = 0
@@ -184,7 +187,8 @@ def setup(url: str, n_devices: int, run_s: float) -> list[tuple[str, int]]:
 
 
 async def _device(address: tuple[str, int], token: str, run_id: int, bodies: list[bytes],
-                  start: float, fast: bool, stats: DeviceStats) -> None:
+                  start: float, heartbeat_phase_s: float, fast: bool,
+                  stats: DeviceStats) -> None:
     headers = {"Authorization": f"Bearer {token}", "Content-Type": "application/json"}
     base = f"/api/v1/device/runs/{run_id}"
     done = asyncio.Event()
@@ -210,14 +214,16 @@ async def _device(address: tuple[str, int], token: str, run_id: int, bodies: lis
 
     async def heartbeat() -> None:
         beat = json.dumps({"state": "running", "run_id": run_id}).encode()
+        # a bridge's heartbeat keeps its own clock, not its runs': phases spread over a period
+        await asyncio.sleep(heartbeat_phase_s)
         while not done.is_set():
-            await asyncio.sleep(HEARTBEAT_S)
             try:
                 r = await beat_link.request("POST", "/api/v1/device/heartbeat", headers, beat)
                 if r.status_code == 200:
                     stats.ok()
             except Exception as exc:
                 stats.errors.append(f"heartbeat {type(exc).__name__}")
+            await asyncio.sleep(HEARTBEAT_S)
 
     await asyncio.sleep(max(0.0, start - time.monotonic()))
     stats.last_ok = time.monotonic()
@@ -243,8 +249,10 @@ async def _finish(link: Link, base: str, n_chunks: int, headers: dict[str, str],
                          "n_samples": n_chunks * int(CHUNK_S * RATE_HZ)}).encode()
     for _ in range(20):
         try:
+            t0 = time.perf_counter()
             r = await link.request("POST", base + "/finish", headers, report)
             if r.status_code == 200:
+                stats.finish_ms.append((time.perf_counter() - t0) * 1e3)
                 stats.ok()
                 return
             stats.errors.append(f"finish {r.status_code}")
@@ -294,7 +302,8 @@ async def simulate(host: str, port: int, devices: list[tuple[str, int]], run_s: 
     stats = [DeviceStats() for _ in devices]
     t0 = time.monotonic() + 1.0
     tasks = [asyncio.create_task(
-        _device((host, port), token, rid, bodies, t0 + rng.uniform(0, CHUNK_S), fast, s))
+        _device((host, port), token, rid, bodies, t0 + rng.uniform(0, CHUNK_S),
+                rng.uniform(0, HEARTBEAT_S), fast, s))
         for (token, rid), s in zip(devices, stats, strict=True)]
     _, late = await asyncio.wait(tasks, timeout=bound_s(run_s))
     for task in late:  # an overloaded server: stop and report what was seen
@@ -367,6 +376,18 @@ def _p99(values: list[float]) -> float:
     return values[min(len(values) - 1, int(0.99 * len(values)))] if values else float("nan")
 
 
+def _median(values: list[float]) -> float | None:
+    return round(statistics.median(values), 1) if values else None
+
+
+def _phase_p99(stats: list[DeviceStats], *, edge: bool) -> float:
+    """p99 of the PUTs of each device's first and last chunk (``edge``), or of the others
+    (answered in order: a device's n-th answered PUT is its n-th chunk)."""
+    picked = sorted(ms for s in stats for i, ms in enumerate(s.put_ms)
+                    if (i in (0, len(s.put_ms) - 1)) == edge)
+    return round(_p99(picked), 1)
+
+
 def summarise(stats: list[DeviceStats], wall_s: float, *, complete: int, fast: bool,
               workers: int, run_s: float, n_chunks: int) -> dict[str, Any]:
     """The figures of one simulation."""
@@ -380,6 +401,11 @@ def summarise(stats: list[DeviceStats], wall_s: float, *, complete: int, fast: b
         "puts_answered": len(lat),
         "put_p50_ms": round(statistics.median(lat), 1) if lat else None,
         "put_p99_ms": round(p99, 1), "put_max_ms": round(lat[-1], 1) if lat else None,
+        # where the tail lies: the first and last chunk of every device (all start within
+        # one chunk period, so their first uploads and finish reports come at once) vs the rest
+        "put_p99_ms_first_last_chunks": _phase_p99(stats, edge=True),
+        "put_p99_ms_other_chunks": _phase_p99(stats, edge=False),
+        "finish_p50_ms": _median([ms for s in stats for ms in s.finish_ms]),
         "max_gap_without_2xx_s": round(max(gaps), 2),
         "devices_over_3s_without_2xx": sum(g > LINK_LOST_S for g in gaps),
         "recordings_complete": f"{complete}/{len(stats)}",

@@ -37,6 +37,7 @@ from backend.schemas import (
 )
 from backend.services import flows, run_leases, runs
 from backend.services import recording_store as store
+from backend.states import RUN_ON_DEVICE
 
 router = APIRouter(prefix="/api/v1/device", tags=["device"])
 SAFETY_CHECK_S = 1.0
@@ -183,11 +184,20 @@ def _store_chunk(db: DbSession, call: DeviceRunCall, seq: int,
     if stored:
         prom.SAMPLES_INGESTED.inc(chunk.n_samples)
     flows.run_finalized(db, run=run)
-    if stored:
+    if stored and _audits_stream(run):
         audit_access(db, call.principal, "create", "samples", run.id, run.patient_id, seq=seq,
-                     n=chunk.n_samples)
+                     n=chunk.n_samples, n_chunks=run.n_chunks)
     db.commit()  # before the answer, as the session's end would (objects stay loaded)
     return stored, chunk, run
+
+
+def _audits_stream(run: Run) -> bool:
+    """Whether the chunk just stored opens or closes its run's sample stream: the first stored
+    chunk, and any chunk stored once the run is off the device (the one that completes it, a
+    late one after the server stopped it). One entry per chunk (two a second per chair) took
+    the audit chain's lock on every upload, which serialised all devices' uploads; each chunk
+    row keeps its own time and digest, and the finish report is audited too."""
+    return run.n_chunks == 1 or run.status not in RUN_ON_DEVICE
 
 
 @router.post("/runs/{run_id}/finish", response_model=FinishOut, responses=ERRORS)

@@ -2,8 +2,8 @@
 polls hold neither a request slot nor a database connection while they wait.
 
 Real uvicorn processes on SQLite and on PostgreSQL, client threads. Saturation is made
-deterministic, not timed: the test holds the audit log's lock (every chunk upload appends an
-audit entry in its own transaction), so the admitted uploads wait inside the server.
+deterministic, not timed: the test holds the run's lock (every chunk upload takes it first),
+so the admitted uploads wait inside the server.
 """
 
 from __future__ import annotations
@@ -54,16 +54,17 @@ def live_backend(stack: str, tmp: Path, name: str, env: dict[str, str]) -> Itera
 
 
 @contextlib.contextmanager
-def audit_log_locked(url: str) -> Iterator[None]:
-    """Hold the lock every audit append takes first (the ``audit_head`` row on PostgreSQL,
-    the database's write lock on SQLite) until the block ends."""
+def run_locked(url: str, run_id: int) -> Iterator[None]:
+    """Hold the lock every write of the run takes first (its row on PostgreSQL, the database's
+    write lock on SQLite) until the block ends."""
     engine = make_engine(url)
     try:
         with engine.connect() as conn:
             if is_sqlite(url):
                 conn.exec_driver_sql("BEGIN IMMEDIATE")
             else:
-                conn.execute(text("UPDATE audit_head SET last_id = last_id WHERE id = 1"))
+                conn.execute(text("SELECT id FROM runs WHERE id = :id FOR UPDATE"),
+                             {"id": run_id})
             try:
                 yield
             finally:
@@ -150,7 +151,7 @@ def test_saturated_server_answers_503_with_retry_after_and_stores_every_chunk_on
                                       json=bridge_chunk(seq))
 
         threads = [threading.Thread(target=put, args=(seq,)) for seq in range(n)]
-        with audit_log_locked(backend.db_url):
+        with run_locked(backend.db_url, rid):
             for th in threads:
                 th.start()
             # two uploads hold the two slots (waiting for the lock): the other six are shed

@@ -14,9 +14,9 @@ from bridge.client import BackendClient, retry_after_s
 from bridge.journal import Journal
 from bridge.uploader import Uploader
 from tests.api.test_load_shedding import (
-    audit_log_locked,
     bridge_chunk,
     device_client,
+    run_locked,
     start_run,
     wait_until_busy,
 )
@@ -47,7 +47,7 @@ def test_uploader_waits_out_a_busy_server_and_loses_no_sample(tmp_path: Path) ->
             journal.finish_run(rid, {"status": "completed", "n_chunks": N_CHUNKS,
                                      "n_samples": N_CHUNKS * 100})
             blocked: list[httpx.Response] = []
-            with audit_log_locked(backend.db_url):
+            with run_locked(backend.db_url, rid):
                 # the server's one request slot is held by a read that waits for the lock
                 holder = threading.Thread(target=lambda: blocked.append(
                     device.get(f"/runs/{rid}")))
