@@ -321,7 +321,8 @@ def bound_s(run_s: float) -> float:
     return 4 * run_s + 30.0
 
 
-def _complete(url: str, devices: list[tuple[str, int]], n_samples: int) -> int:
+def recordings_complete(url: str, devices: list[tuple[str, int]], n_samples: int) -> int:
+    """How many of the devices' runs are completed with all ``n_samples`` samples."""
     from sqlalchemy import func, select
 
     from backend.db import make_engine
@@ -361,7 +362,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         finally:
             stop_server(proc)
         n_chunks = int(run_s / CHUNK_S)
-        complete = _complete(url, devices, n_chunks * int(CHUNK_S * RATE_HZ))
+        complete = recordings_complete(url, devices, n_chunks * int(CHUNK_S * RATE_HZ))
     finally:
         drop_pg_database(pg, "nmes_bench_devices")
     out = summarise(stats, wall_s, complete=complete, fast=args.fast, workers=args.workers,

@@ -11,7 +11,7 @@ import pytest
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from backend.models import Run, RunChunk
+from backend.models import AuditEntry, Run, RunChunk
 from backend.routers import device as device_router
 from backend.services import runs as runs_service
 from tests.api.world import World, chunk_body, claim_and_start
@@ -414,3 +414,33 @@ def test_a_stall_of_the_whole_machine_is_named_as_the_hosts() -> None:
     calm = {**stall, "steal_ms": 10.0}  # the same stall on a machine its host let run
     assert not host_froze(calm) and not host_froze({**stall, "steal_ms": None})
     assert "host stopped" not in (stall_text({"stall": calm}) or "")
+
+
+def test_uploads_are_audited_once_per_run_stream_and_when_the_run_completes(
+        world: World, db: Session) -> None:
+    rid = claim_and_start(world)["run_id"]
+    dev = world.client("device")
+    for seq in range(4):
+        assert dev.put(f"/api/v1/device/runs/{rid}/chunks/{seq}",
+                       json=chunk_body(seq * 0.5, 100)).status_code == 201
+    assert dev.put(f"/api/v1/device/runs/{rid}/chunks/3",  # a retry: no entry
+                   json=chunk_body(1.5, 100)).status_code == 200
+
+    def sample_entries() -> list[dict[str, Any]]:
+        db.expire_all()
+        return [e.detail for e in db.scalars(select(AuditEntry).where(
+            AuditEntry.resource == "samples", AuditEntry.resource_id == str(rid),
+            AuditEntry.action == "create").order_by(AuditEntry.id))]
+
+    # the stream's first chunk only, not one entry per chunk (two a second per chair)
+    assert sample_entries() == [{"seq": 0, "n": 100, "n_chunks": 1}]
+    fin = {"status": "completed", "n_chunks": 6, "n_samples": 600}
+    assert dev.post(f"/api/v1/device/runs/{rid}/finish", json=fin).json()["status"] == "ending"
+    assert dev.put(f"/api/v1/device/runs/{rid}/chunks/4",
+                   json=chunk_body(2.0, 100)).status_code == 201
+    assert dev.put(f"/api/v1/device/runs/{rid}/chunks/5",
+                   json=chunk_body(2.5, 100)).status_code == 201
+    # a chunk that arrives while the run is ending is still the device's stream; the one that
+    # completes the run closes it and is audited
+    assert [e["seq"] for e in sample_entries()] == [0, 5]
+    assert db.get(Run, rid).status == "completed"  # type: ignore[union-attr]

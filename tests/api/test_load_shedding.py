@@ -126,6 +126,20 @@ def test_admission_hands_slots_over_in_order_and_sheds_beyond_its_line() -> None
     assert asyncio.run(scenario()) == [False, True, True, 2, False, 0, True]
 
 
+def test_a_longer_line_waits_instead_of_shedding() -> None:
+    async def scenario() -> list[bool]:
+        gate = Admission(max_requests=1, queue_s=5.0, max_line=3)
+        assert await gate.acquire()
+        line = [asyncio.create_task(gate.acquire()) for _ in range(3)]
+        await asyncio.sleep(0)
+        shed = await gate.acquire()  # the fourth waiter finds the line full
+        for _ in line:
+            gate.release()
+        return [shed, *[await task for task in line]]
+
+    assert asyncio.run(scenario()) == [False, True, True, True]
+
+
 def test_a_pool_too_small_for_the_request_slots_is_refused() -> None:
     with pytest.raises(ValueError, match="NMES_DB_POOL_SIZE=5 is too small"):
         Settings(NMES_MAX_REQUESTS=4, NMES_DB_POOL_SIZE=5)

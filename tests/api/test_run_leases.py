@@ -62,6 +62,9 @@ def test_a_silent_device_loses_its_run_and_its_journal_still_arrives(world: Worl
     assert dev.put(f"/api/v1/device/runs/{rid}/chunks/3",
                    json=chunk_body(1.5, 100)).status_code == 201
     assert run_row(db, rid).metrics["n_samples"] == 300  # type: ignore[index]
+    late = db.scalars(select(AuditEntry).where(  # a late chunk is audited on its own
+        AuditEntry.resource == "samples", AuditEntry.resource_id == str(rid))).all()
+    assert [e.detail["seq"] for e in late] == [0, 3]
     fin = {"status": "stopped", "stop_cause": "link_lost", "stop_t_s": 2.0, "n_chunks": 4,
            "n_samples": 400}
     r = dev.post(f"/api/v1/device/runs/{rid}/finish", json=fin)
