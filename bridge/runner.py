@@ -311,69 +311,71 @@ class Runner:
         newer = older
         # clock stamps of the tick that commanded the last PW (the hold rule counts from it)
         t_pw = t_sunk = t_hooked = t_end = 0.0
-        t0 = clock.now()
-        k = 0
-        while k < n:
-            t = k * ts
-            deadline = t0 + t
-            clock.sleep_until(deadline)
-            woke = clock.now()
-            c0 = time.perf_counter()
-            ref = 0.0
-            try:
-                # the reference of this instant, also for the sample that records a stop
-                # (a stopped run's reference does not drop to 0 at its end)
-                ref = program.reference_deg(t)
-                t_ref = clock.now()
-                raw = read()
-                t_read = clock.now()
-                angle = None if raw is None else raw - rest
-                age = reading_age() if reading_age else None
-                t_check = clock.now()
-                cause = monitor.check(t, angle, now_s=t_check, angle_age_s=age)
-                if cause is None and angle is not None:  # check() rejects a missing angle
-                    cause = monitor.check_tracking(t, ts, ref, angle)
-                if cause is not None or angle is None:
-                    cause = cause or StopCause.ANGLE_MISSING
-                    stim.set_pw_us(0.0)  # PW 0 in this very tick; stop() follows in execute
-                    if angle is not None and math.isfinite(angle):
-                        sink.add(t, ref, angle, 0.0, extras())
-                        n_recorded += 1
-                    if cause is StopCause.DEADLINE_MISSED:
-                        kernel = (probe.sample().minus(older)
-                                  if probe is not None and older is not None else None)
-                        stall = Stall.from_stamps(
-                            self.config.max_pw_hold_s, deadline, t_pw, t_sunk, t_hooked,
-                            t_end, woke, t_ref, t_read, t_check, kernel)
+        try:
+            t0 = clock.now()
+            k = 0
+            while k < n:
+                t = k * ts
+                deadline = t0 + t
+                clock.sleep_until(deadline)
+                woke = clock.now()
+                c0 = time.perf_counter()
+                ref = 0.0
+                try:
+                    # the reference of this instant, also for the sample that records a stop
+                    # (a stopped run's reference does not drop to 0 at its end)
+                    ref = program.reference_deg(t)
+                    t_ref = clock.now()
+                    raw = read()
+                    t_read = clock.now()
+                    angle = None if raw is None else raw - rest
+                    age = reading_age() if reading_age else None
+                    t_check = clock.now()
+                    cause = monitor.check(t, angle, now_s=t_check, angle_age_s=age)
+                    if cause is None and angle is not None:  # check() rejects a missing angle
+                        cause = monitor.check_tracking(t, ts, ref, angle)
+                    if cause is not None or angle is None:
+                        cause = cause or StopCause.ANGLE_MISSING
+                        stim.set_pw_us(0.0)  # PW 0 in this very tick; stop() follows in execute
+                        if angle is not None and math.isfinite(angle):
+                            sink.add(t, ref, angle, 0.0, extras())
+                            n_recorded += 1
+                        if cause is StopCause.DEADLINE_MISSED:
+                            kernel = (probe.sample().minus(older)
+                                      if probe is not None and older is not None else None)
+                            stall = Stall.from_stamps(
+                                self.config.max_pw_hold_s, deadline, t_pw, t_sunk, t_hooked,
+                                t_end, woke, t_ref, t_read, t_check, kernel)
+                        break
+                    pw = stim.set_pw_us(program.tick(t, angle))
+                    t_pw = clock.now()
+                    monitor.note_pw(t_pw)
+                    sink.add(t, ref, angle, pw, extras())
+                    n_recorded += 1
+                    t_sunk = clock.now()
+                    if hook is not None:
+                        hook(t, ref, angle, pw)
+                    t_hooked = clock.now()
+                except Exception:
+                    log.exception("run %s: error in tick at t=%.3f s", plan.run_id, t)
+                    stim.set_pw_us(0.0)
+                    cause = StopCause.BRIDGE_ERROR
                     break
-                pw = stim.set_pw_us(program.tick(t, angle))
-                t_pw = clock.now()
-                monitor.note_pw(t_pw)
-                sink.add(t, ref, angle, pw, extras())
-                n_recorded += 1
-                t_sunk = clock.now()
-                if hook is not None:
-                    hook(t, ref, angle, pw)
-                t_hooked = clock.now()
-            except Exception:
-                log.exception("run %s: error in tick at t=%.3f s", plan.run_id, t)
-                stim.set_pw_us(0.0)
-                cause = StopCause.BRIDGE_ERROR
-                break
-            compute_s.append(time.perf_counter() - c0)
-            late_s.append(woke - deadline)
-            if is_done():
-                break
-            end = clock.now()
-            slot = math.floor((end - t0) / ts + 1e-9)
-            missed = max(0, slot - k)
-            missed_total += missed  # reported (timing), not a stop cause by itself
-            if probe is not None and k // probe_every != max(k + 1, slot) // probe_every:
-                older, newer = newer, probe.sample()
-            k = max(k + 1, slot)
-            t_end = clock.now()
-        if probe is not None:
-            probe.close()
+                compute_s.append(time.perf_counter() - c0)
+                late_s.append(woke - deadline)
+                if is_done():
+                    break
+                end = clock.now()
+                slot = math.floor((end - t0) / ts + 1e-9)
+                missed = max(0, slot - k)
+                missed_total += missed  # reported (timing), not a stop cause by itself
+                if probe is not None and k // probe_every != max(k + 1, slot) // probe_every:
+                    older, newer = newer, probe.sample()
+                k = max(k + 1, slot)
+                t_end = clock.now()
+        finally:  # the probe holds open files: closed on any way out
+            if probe is not None:
+                probe.close()
         latency = None
         if cause in (StopCause.BROWSER_STOP, StopCause.BRIDGE_SHUTDOWN) and self.signal.received_at:
             latency = time.monotonic() - self.signal.received_at
