@@ -256,7 +256,9 @@ async def commands(run: DeviceRunDep, principal: DevicePrincipal, db: DbSession,
                 remaining = deadline - time.monotonic()
                 if command["stop"] or remaining <= 0:
                     if command["stop"]:  # the page learns at once that the device has the stop
-                        request.app.state.live.publish(run_id, {
+                        # in a thread: a Redis publish is a blocking round trip (up to its 2 s
+                        # timeout), which on the event loop held every other request
+                        await run_in_threadpool(request.app.state.live.publish, run_id, {
                             "type": "stop_delivered", "stop_cause": command["cause"]})
                     return CommandOut(**command)
                 await _sleep_until(woke, min(remaining, _until_safety_check_s()))

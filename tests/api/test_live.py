@@ -102,3 +102,29 @@ def test_live_stream_through_redis_between_two_app_processes(
         for a in (publisher, subscriber):
             a.state.live.close()
             a.state.engine.dispose()
+
+
+def test_the_page_learns_when_the_device_has_taken_the_stop(world: World) -> None:
+    rid, dev, clin = world.ids["run"], world.client("device"), world.client("clinician")
+    events: list[dict[str, Any]] = []
+    th = threading.Thread(target=collect, args=(clin, rid, events), daemon=True)
+    th.start()
+    assert dev.get("/api/v1/device/runs/next").json()["run_id"] == rid
+    deadline = time.monotonic() + 5
+    while not events and time.monotonic() < deadline:  # the subscriber is connected
+        time.sleep(0.02)
+    time.sleep(0.2)
+    assert dev.post(f"/api/v1/device/runs/{rid}/started", json={}).status_code == 200
+    assert dev.put(f"/api/v1/device/runs/{rid}/chunks/0",
+                   json=chunk_body(0.0, 20)).status_code == 201
+    assert clin.post(f"/api/v1/runs/{rid}/stop").status_code == 200
+    command = dev.get(f"/api/v1/device/runs/{rid}/commands", params={"wait_s": 5}).json()
+    assert command["stop"] is True and command["cause"] == "browser_stop"
+    assert dev.post(f"/api/v1/device/runs/{rid}/finish", json={
+        "status": "stopped", "stop_cause": "browser_stop", "stop_t_s": 0.1, "n_chunks": 1,
+        "n_samples": 20}).status_code == 200
+    th.join(15)
+    assert not th.is_alive(), "the stream did not end with the run"
+    delivered = [e for e in events if e["event"] == "stop_delivered"]
+    assert [e["stop_cause"] for e in delivered] == ["browser_stop"], [e["event"] for e in events]
+    assert events[-1]["event"] == "status" and events[-1]["status"] == "stopped"
