@@ -37,7 +37,7 @@ from backend.routers import (
 from backend.routers import sessions as sessions_router
 from backend.schemas import Problem
 from backend.security import SecurityHeaders
-from backend.settings import REQUEST_LINE_PER_SLOT, Settings
+from backend.settings import Settings
 from backend.sweeper import RunSweeper
 
 Scope = MutableMapping[str, Any]
@@ -221,6 +221,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(BodyLimit)
     app.add_middleware(LoadShedding, admission=Admission(
         settings.max_requests, settings.request_queue_s,
-        max_line=settings.request_line or REQUEST_LINE_PER_SLOT * settings.max_requests))
+        max_line=settings.request_line))
     app.add_middleware(SecurityHeaders, hsts=settings.secure_cookies)  # outermost: every answer
     return app

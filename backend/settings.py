@@ -145,6 +145,8 @@ class Settings(BaseSettings):
             if self.audit_key is not None and secret_key_problem(self.audit_key):
                 raise ValueError(f"NMES_ENV=production: AUDIT_KEY "
                                  f"{secret_key_problem(self.audit_key)}")
+        if self.request_line == 0:
+            self.request_line = REQUEST_LINE_PER_SLOT * self.max_requests
         if self.db_pool_size == 0:
             self.db_pool_size = self.max_requests + POOL_RESERVE
         elif self.db_pool_size < self.max_requests + POOL_RESERVE:

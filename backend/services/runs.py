@@ -600,10 +600,10 @@ def stop_commands(db: Session, *, run_ids: Sequence[int]) -> dict[int, dict[str,
     """:func:`stop_command` of many runs in one query (the waiting long polls of a process);
     a run that does not exist is left out."""
     rows = db.execute(_STOP_STATE.where(Run.id.in_(run_ids))).all()
-    return {row.id: stop_command(row) for row in rows}
+    return {row.id: stop_command(cast(Row[Any], row)) for row in rows}
 
 
-def stop_command(run: Run | Row[Any] | Any) -> dict[str, Any]:
+def stop_command(run: Run | Row[Any]) -> dict[str, Any]:
     """What the commands long poll answers (of a run, or a row of :data:`_STOP_STATE`)."""
     if run.stop_requested_at is not None:
         return {"stop": True, "cause": run.stop_request_cause,
