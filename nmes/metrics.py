@@ -45,7 +45,7 @@ def tec_s(
 
     The leg tracks while |reference - angle| <= ``band_deg``. TEC is the first instant, after the
     leg first came within the band, from which the error stays outside the band for ``loss_s``
-    in a row; it is the run length if that never happens.
+    in a row; it is the run length if that never happens. ``t_s`` increases.
     """
     t, ref, angle = _arrays(t_s, ref_deg, angle_deg)
     step = float(np.median(np.diff(t))) if t.size > 1 else 0.0
@@ -53,15 +53,16 @@ def tec_s(
     inside_idx = np.flatnonzero(~outside)
     if inside_idx.size == 0:
         return None
-    run_start: int | None = None
-    for k in range(int(inside_idx[0]), t.size):
-        if not outside[k]:
-            run_start = None
-            continue
-        if run_start is None:
-            run_start = k
-        if t[k] + step - t[run_start] >= loss_s - 1e-9:
-            return float(t[run_start] - t[0])
+    first = int(inside_idx[0])
+    # the runs of samples outside the band after the leg first tracked; the times increase,
+    # so a run lasts loss_s as soon as its last sample is loss_s past its first (vectorised:
+    # the loop over samples was the largest cost of a run's metrics, computed at every finish)
+    edges = np.diff(np.concatenate(([0], outside[first:].astype(np.int8), [0])))
+    starts = np.flatnonzero(edges == 1) + first
+    ends = np.flatnonzero(edges == -1) + first - 1
+    lost = t[ends] + step - t[starts] >= loss_s - 1e-9
+    if lost.any():
+        return float(t[starts[int(np.argmax(lost))]] - t[0])
     return duration_s(t)
 
 

@@ -127,14 +127,17 @@ def unpack(data: bytes, columns: Sequence[str], n_samples: int) -> dict[str, Flo
 
 def load_columns(
     db: Session, *, run_id: int, columns: Sequence[str] | None = None,
+    layout: Sequence[str] | None = None,
 ) -> dict[str, FloatArray]:
     """Samples of a run, concatenated in chunk order (empty arrays if none).
 
     ``columns`` picks the columns wanted, any subset in any order (default: all of them);
     the chunks are always unpacked with the run's stored layout (``Run.columns``), so a
     subset never shifts the offsets. A column the run does not have raises KeyError.
+    ``layout``: ``Run.columns`` if the caller has the run loaded (saves reading it).
     """
-    layout = db.scalar(select(Run.columns).where(Run.id == run_id))
+    if layout is None:
+        layout = db.scalar(select(Run.columns).where(Run.id == run_id))
     wanted = list(columns) if columns is not None else list(layout or REQUIRED_COLUMNS)
     rows = db.execute(select(RunChunk.n_samples, RunChunk.data).where(RunChunk.run_id == run_id)
                       .order_by(RunChunk.seq)).all()

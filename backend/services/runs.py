@@ -17,7 +17,6 @@ from sqlalchemy import (
     Row,
     Table,
     bindparam,
-    func,
     insert,
     select,
     union_all,
@@ -500,17 +499,20 @@ def finish_run(db: Session, *, run: Run, report: dict[str, Any]) -> Run:
                                 "report")
         maybe_finalize(db, run=run)
         return run
+    # one read of the stored chunk numbers serves the report's check, the count and the
+    # missing list (100 chairs ending together made the repeated reads a CPU burst)
+    seqs = stored_seqs(db, run_id=run.id)
     if _server_stopped(run):  # the bridge's late report: kept, the run stays stopped
-        _check_report(db, run, report)
+        _check_report(run, report, seqs)
         run.finish_report, run.stop_t_s = report, report.get("stop_t_s")
         run.timing, run.rho_result = report.get("timing"), report.get("rho_result")
-        _refresh_metrics(db, run)
+        _refresh_metrics(db, run, seqs)
         db.flush()
         return run
     if run.status not in ("claimed", "running"):
         raise ConflictError(f"run {run.id} is {run.status}: only a claimed or running run can "
                             "finish")
-    _check_report(db, run, report)
+    _check_report(run, report, seqs)
     run.finish_report = report
     run.stop_cause = report.get("stop_cause")
     run.stop_t_s = report.get("stop_t_s")
@@ -518,19 +520,19 @@ def finish_run(db: Session, *, run: Run, report: dict[str, Any]) -> Run:
     run.rho_result = report.get("rho_result")
     run.status, run.ended_at = "ending", utcnow()
     run.device_seen_at = run.ended_at
-    db.flush()
-    maybe_finalize(db, run=run)
+    if not maybe_finalize(db, run=run, seqs=seqs):
+        db.flush()
     return run
 
 
-def _check_report(db: Session, run: Run, report: dict[str, Any]) -> None:
+def _check_report(run: Run, report: dict[str, Any], seqs: Sequence[int]) -> None:
     if report["status"] == "stopped" and not report.get("stop_cause"):
         raise InvalidError("a stopped run needs its stop_cause")
     if report["status"] == "completed" and report.get("stop_cause"):
         raise InvalidError("a completed run has no stop_cause (report status 'stopped')")
     if run.kind != "rho_test" and report.get("rho_result") is not None:
         raise InvalidError("rho_result belongs to rho tests only")
-    last = db.scalar(select(func.max(RunChunk.seq)).where(RunChunk.run_id == run.id))
+    last = max(seqs, default=None)
     if last is not None and last >= report["n_chunks"]:
         raise ConflictError(f"chunk {last} of run {run.id} is stored but the report says "
                             f"{report['n_chunks']} chunks (0 to {report['n_chunks'] - 1})")
@@ -539,40 +541,60 @@ def _check_report(db: Session, run: Run, report: dict[str, Any]) -> None:
                            "are stored already")
 
 
+def stored_seqs(db: Session, *, run_id: int) -> list[int]:
+    """The numbers of a run's stored chunks, in no particular order."""
+    return list(db.scalars(select(RunChunk.seq).where(RunChunk.run_id == run_id)))
+
+
+def _missing(report: Mapping[str, Any], seqs: Sequence[int]) -> list[int]:
+    have = set(seqs)
+    return [s for s in range(int(report["n_chunks"])) if s not in have]
+
+
 def missing_chunks(db: Session, *, run: Run) -> list[int]:
-    """Chunk numbers below the reported count that are not stored yet."""
+    """Chunk numbers below the reported count that are not stored yet.
+
+    A final run answers from its metrics: they were computed, under the run's lock, from the
+    chunks stored when it became final and again after every late chunk it took.
+    """
     if run.finish_report is None:
         return []
-    have = set(db.scalars(select(RunChunk.seq).where(RunChunk.run_id == run.id)))
-    return [s for s in range(int(run.finish_report["n_chunks"])) if s not in have]
+    if run.status in RUN_TERMINAL and run.metrics is not None:
+        return list(run.metrics.get("missing_chunks", []))
+    return _missing(run.finish_report, stored_seqs(db, run_id=run.id))
 
 
-def maybe_finalize(db: Session, *, run: Run) -> bool:
+def maybe_finalize(db: Session, *, run: Run, seqs: Sequence[int] | None = None) -> bool:
     """Finish an ``ending`` run whose chunks are all stored: metrics, final status.
 
-    The caller holds the run's lock (:func:`lock_run`).
+    The caller holds the run's lock (:func:`lock_run`); ``seqs``, the stored chunk numbers,
+    if it has read them under that lock.
     """
     report = run.finish_report
     if run.status != "ending" or report is None:
         return False
-    if count_chunks(db, run_id=run.id) != report["n_chunks"]:
+    seqs = stored_seqs(db, run_id=run.id) if seqs is None else seqs
+    if len(seqs) != report["n_chunks"]:
         return False
-    _refresh_metrics(db, run)
+    _refresh_metrics(db, run, seqs)
     run.status, run.finished_at = report["status"], utcnow()
     db.flush()
     return True
 
 
-def _refresh_metrics(db: Session, run: Run) -> None:
-    """(Re)compute a run's metrics from every stored sample; say what is missing."""
+def _refresh_metrics(db: Session, run: Run, seqs: Sequence[int] | None = None) -> None:
+    """(Re)compute a run's metrics from every stored sample; say what is missing (``seqs``: the
+    stored chunk numbers, if the caller read them under the run's lock)."""
     metrics = compute_metrics(db, run=run)
     report = run.finish_report
-    missing = missing_chunks(db, run=run)
-    if missing:
-        metrics["missing_chunks"] = missing
-    if report is not None and not missing and run.n_samples != report["n_samples"]:
-        # the chunks are complete but the sample count disagrees: keep the data, say so
-        metrics["warning"] = f"report said {report['n_samples']} samples, {run.n_samples} stored"
+    if report is not None:
+        missing = _missing(report, stored_seqs(db, run_id=run.id) if seqs is None else seqs)
+        if missing:
+            metrics["missing_chunks"] = missing
+        elif run.n_samples != report["n_samples"]:
+            # the chunks are complete but the sample count disagrees: keep the data, say so
+            metrics["warning"] = (f"report said {report['n_samples']} samples, "
+                                  f"{run.n_samples} stored")
     run.metrics = metrics
 
 
@@ -580,7 +602,8 @@ def compute_metrics(db: Session, *, run: Run) -> dict[str, Any]:
     """Metrics of a run's recording: SPEC section 6 for controlled runs."""
     if not run.columns or run.n_samples == 0:
         return {"n_samples": 0}
-    cols = store.load_columns(db, run_id=run.id, columns=run.columns)
+    with db.no_autoflush:  # the chunk rows read do not depend on the run's pending changes
+        cols = store.load_columns(db, run_id=run.id, columns=run.columns, layout=run.columns)
     out: dict[str, Any] = {"n_samples": int(cols["t_s"].size)}
     if run.kind in ("controlled", "imported") and run.reference in ("sine", "step"):
         out.update(run_metrics(run.reference, cols["t_s"], cols["ref_deg"],
@@ -632,12 +655,6 @@ def void_run(db: Session, *, run: Run, user_id: int, reason: str) -> Run:
     run.voided_at, run.voided_by_id, run.void_reason = utcnow(), user_id, reason
     db.flush()
     return run
-
-
-def count_chunks(db: Session, *, run_id: int) -> int:
-    """Stored chunks of a run."""
-    return int(db.scalar(select(func.count()).select_from(RunChunk)
-                         .where(RunChunk.run_id == run_id)) or 0)
 
 
 def read_samples(db: Session, *, run: Run, max_points: int | None) -> dict[str, Any]:

@@ -112,6 +112,35 @@ def test_tec_counts_loss_only_after_the_leg_first_tracked() -> None:
     assert tec_s(T, ref, angle) == pytest.approx(30.0)
 
 
+def _tec_by_sample_s(t: np.ndarray, ref: np.ndarray, angle: np.ndarray) -> float | None:
+    """SPEC 6's TEC walked sample by sample (the definition the vectorised one must match)."""
+    step = float(np.median(np.diff(t)))
+    outside = np.abs(ref - angle) > 5.0
+    if outside.all():
+        return None
+    run_start = None
+    for k in range(int(np.flatnonzero(~outside)[0]), t.size):
+        if not outside[k]:
+            run_start = None
+            continue
+        run_start = k if run_start is None else run_start
+        if t[k] + step - t[run_start] >= 5.0 - 1e-9:
+            return float(t[run_start] - t[0])
+    return float(t[-1] - t[0] + step)
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_tec_matches_the_sample_by_sample_definition(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    t = 3.0 + np.cumsum(rng.uniform(0.004, 0.006, 2000))   # a jittered 200 Hz clock, 10 s
+    ref = 20.0 + 10.0 * np.sin(t)
+    # excursions of random length far out of the band: some past 5 s, some at the very end
+    angle = ref + rng.normal(0.0, 1.0, t.size)
+    for start in rng.integers(0, t.size, rng.integers(0, 6)):
+        angle[start:start + int(rng.integers(1, 1600))] = ref[0] + 30.0
+    assert tec_s(t, ref, angle) == _tec_by_sample_s(t, ref, angle)
+
+
 def test_never_tracked_is_nc() -> None:
     ref = np.full_like(T, 40.0)
     m = run_metrics("step", T, ref, np.zeros_like(T))
