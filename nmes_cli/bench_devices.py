@@ -356,9 +356,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         port = free_port()
         proc = start_server(url, port, args.workers, redis_url=redis_url)
         try:
-            load_before = os.getloadavg()
+            load_before, cpu_before = os.getloadavg(), server_cpu_s(proc.pid)
             stats, wall_s = asyncio.run(simulate("127.0.0.1", port, devices, run_s, args.fast))
-            load_after = os.getloadavg()
+            load_after, cpu_after = os.getloadavg(), server_cpu_s(proc.pid)
         finally:
             stop_server(proc)
         n_chunks = int(run_s / CHUNK_S)
@@ -367,8 +367,43 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         drop_pg_database(pg, "nmes_bench_devices")
     out = summarise(stats, wall_s, complete=complete, fast=args.fast, workers=args.workers,
                     run_s=run_s, n_chunks=n_chunks)
+    out["server_cpu_s"] = {k: round(cpu_after[k] - cpu_before.get(k, 0.0), 2)
+                           for k in cpu_after}
+    if cpu_after and out["puts_answered"]:
+        api_s = out["server_cpu_s"]["api_user"] + out["server_cpu_s"]["api_system"]
+        out["api_cpu_ms_per_put"] = round(api_s * 1e3 / out["puts_answered"], 2)
     out["load_average_1_5_15_before"] = [round(x, 1) for x in load_before]
     out["load_average_1_5_15_after"] = [round(x, 1) for x in load_after]
+    return out
+
+
+def server_cpu_s(group_id: int) -> dict[str, float]:
+    """CPU seconds used so far by the API processes (the process group ``group_id``: uvicorn
+    and its workers), user and system apart, and by every PostgreSQL process of the machine
+    (its backends serve the bench; one that exited is not counted). Read from /proc: on a
+    shared, noisy machine the CPU a run costs is steadier than its latencies. Empty where
+    there is no /proc."""
+    out = {"api_user": 0.0, "api_system": 0.0, "postgres": 0.0}
+    tick_s = 1.0 / os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 0.01
+    try:
+        pids = [p for p in os.listdir("/proc") if p.isdigit()]
+    except OSError:
+        return {}
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                stat = f.read()
+        except OSError:
+            continue  # ended meanwhile
+        comm = stat[stat.index("(") + 1:stat.rindex(")")]
+        fields = stat[stat.rindex(")") + 2:].split()
+        # fields[2] is the process group, fields[11] and [12] user and system time (ticks)
+        user_s, system_s = int(fields[11]) * tick_s, int(fields[12]) * tick_s
+        if int(fields[2]) == group_id:
+            out["api_user"] += user_s
+            out["api_system"] += system_s
+        elif comm.startswith("postgres"):
+            out["postgres"] += user_s + system_s
     return out
 
 

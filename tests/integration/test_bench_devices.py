@@ -21,10 +21,15 @@ def test_the_bench_devices_deliver_every_chunk_and_their_finish(tmp_path: Path) 
     port = free_port()
     proc = start_server(url, port, 1)
     try:
+        cpu_before = bench_devices.server_cpu_s(proc.pid)
         stats, _ = asyncio.run(bench_devices.simulate("127.0.0.1", port, devices, run_s,
                                                       fast=False))
+        cpu_after = bench_devices.server_cpu_s(proc.pid)
     finally:
         stop_server(proc)
+    # the server's own CPU is read from its process group (the bench's steadier figure)
+    assert cpu_after["api_user"] + cpu_after["api_system"] > (
+        cpu_before["api_user"] + cpu_before["api_system"])
     n_chunks = int(run_s / bench_devices.CHUNK_S)
     for device in stats:
         assert device.errors == []
