@@ -7,6 +7,7 @@ See docs/bayes.md.
 """
 
 from nmes.bayes.optimiser import (
+    PROPOSAL_OVER_MODEL_P,
     Assessment,
     ModelPrior,
     PriorFn,
@@ -15,6 +16,7 @@ from nmes.bayes.optimiser import (
     SafetySettings,
     expected_improvement,
     in_trust_region,
+    proposal_preferred,
     propose,
     scale,
     unscale,
@@ -22,6 +24,7 @@ from nmes.bayes.optimiser import (
 from nmes.bayes.prior import model_prior, observation, run_fractions
 
 __all__ = [
+    "PROPOSAL_OVER_MODEL_P",
     "Assessment",
     "ModelPrior",
     "PriorFn",
@@ -32,6 +35,7 @@ __all__ = [
     "in_trust_region",
     "model_prior",
     "observation",
+    "proposal_preferred",
     "propose",
     "run_fractions",
     "scale",

@@ -154,6 +154,9 @@ class Assessment:
     safe : in the trust region and both probabilities at most ``p_unsafe_max``.
     runs_near : this patient's runs (any outcome) within ``trust_radius`` of the gains: how much
         of the estimate rests on the patient's own evidence nearby rather than on the model.
+    p_proposal_better : P(the proposal's RMSE is below this gain set's), next session, from
+        the two posteriors of log RMSE taken as independent (their correlation, high for
+        nearby gains, is ignored: the probability is pulled towards 0.5, the cautious side).
     """
 
     gains: RiseGains
@@ -165,6 +168,7 @@ class Assessment:
     in_trust_region: bool
     safe: bool
     runs_near: int
+    p_proposal_better: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict."""
@@ -173,7 +177,8 @@ class Assessment:
                 "rmse_interval_deg": list(self.rmse_interval_deg),
                 "model_rmse_deg": self.model_rmse_deg, "p_nc": self.p_nc,
                 "p_saturation": self.p_saturation, "in_trust_region": self.in_trust_region,
-                "safe": self.safe, "runs_near": self.runs_near}
+                "safe": self.safe, "runs_near": self.runs_near,
+                "p_proposal_better": self.p_proposal_better}
 
 
 @dataclass(frozen=True)
@@ -405,7 +410,7 @@ def propose(
     z_own = scale(np.array([o.gains for o in own]).reshape(-1, 4), box)
     assessments = () if assess is None else _assess(
         models, prior, np.asarray(assess, float).reshape(-1, 4), centres, z_own,
-        session_index, box, safety)
+        session_index, box, safety, picked=(float(mu), float(sd)))
     return Proposal(
         gains=RiseGains(*(float(v) for v in gains)), source=source,
         expected_rmse_deg=math.exp(mu),
@@ -437,9 +442,10 @@ def _runs_near(z: FloatArray, z_own: FloatArray, radius: float) -> list[int]:
 
 
 def _assess(models: _Models, prior: PriorFn, gains: FloatArray, centres: FloatArray,
-            z_own: FloatArray, session_index: int, box: GainBox, safety: SafetySettings
-            ) -> tuple[Assessment, ...]:
-    """The fitted GPs' judgement of the gain sets ``gains`` (n, 4), next session."""
+            z_own: FloatArray, session_index: int, box: GainBox, safety: SafetySettings,
+            picked: tuple[float, float]) -> tuple[Assessment, ...]:
+    """The fitted GPs' judgement of the gain sets ``gains`` (n, 4), next session, against the
+    proposal's posterior ``picked`` (mean, sd of log RMSE)."""
     if gains.shape[0] == 0:
         return ()
     z = scale(gains, box)
@@ -455,8 +461,27 @@ def _assess(models: _Models, prior: PriorFn, gains: FloatArray, centres: FloatAr
             RiseGains(*(float(v) for v in gains[i])), math.exp(mu),
             _interval_deg(mu, sd),
             float(post.model_rmse_deg[i]), float(post.p_nc[i]), float(post.p_sat[i]),
-            bool(inside[i]), ok, near[i]))
+            bool(inside[i]), ok, near[i],
+            float(norm.cdf((mu - picked[0]) / math.hypot(sd, picked[1])))))
     return tuple(out)
+
+
+PROPOSAL_OVER_MODEL_P = 0.8
+"""The proposal replaces the model's best (the IGA's pick on the session's model) only when the
+GPs give it at least this probability of a lower RMSE, or when the model's best is not safe
+and the proposal is: a run is a patient's therapy, and an exploratory proposal cost runs in the
+paired study (docs/bayes.md)."""
+
+
+def proposal_preferred(proposal: Proposal, model_best: Assessment | None) -> bool:
+    """Whether ``proposal`` should be run instead of ``model_best`` (its assessment by the same
+    GPs; None: nothing to compare, the proposal stands). Chosen a priori, not fitted to a
+    plant: see :data:`PROPOSAL_OVER_MODEL_P`."""
+    if model_best is None or model_best.p_proposal_better is None:
+        return True
+    if not model_best.safe and proposal.source == "acquisition":
+        return True
+    return model_best.p_proposal_better >= PROPOSAL_OVER_MODEL_P
 
 
 REFINE_TOP = 8

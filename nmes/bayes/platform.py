@@ -33,10 +33,12 @@ import numpy as np
 import numpy.typing as npt
 
 from nmes.bayes.optimiser import (
+    PROPOSAL_OVER_MODEL_P,
     Assessment,
     Proposal,
     RunObservation,
     SafetySettings,
+    proposal_preferred,
     propose,
 )
 from nmes.bayes.prior import model_prior, observation
@@ -146,15 +148,26 @@ class SessionProposal:
 
 
 def default_choice(proposal: Proposal | None) -> tuple[str, str]:
-    """The gain set the page preselects and why (module notes; docs/bayes.md)."""
+    """The gain set the page preselects and why (module notes; docs/bayes.md): the proposal
+    when it rests on this patient's safe runs and the GPs prefer it to the model's best
+    (:func:`nmes.bayes.proposal_preferred`, the study's rule too), else the model's best."""
     if proposal is None:
         return MODEL_BEST, "no proposal: no safe run of this reference to start from"
     if not proposal.centred_on_own:
         return MODEL_BEST, ("cold start: the proposal rests on the clinic's other patients "
                             "only, not on a safe run of this patient")
-    return PROPOSAL, ("the proposal lies within the trust region of this patient's safe runs "
-                      "and passed the safety thresholds on them; the model's best was checked "
-                      "on the model only")
+    best = proposal.assessments[0] if proposal.assessments else None
+    region = ("the proposal lies within the trust region of this patient's safe runs and "
+              "passed the safety thresholds on them")
+    if best is None or best.p_proposal_better is None:
+        return PROPOSAL, region
+    chance = (f"a {best.p_proposal_better:.0%} chance of a lower RMSE than the model's best "
+              f"({PROPOSAL_OVER_MODEL_P:.0%} needed)")
+    if not proposal_preferred(proposal, best):
+        return MODEL_BEST, f"the patient's runs give the proposal only {chance}"
+    if best.p_proposal_better < PROPOSAL_OVER_MODEL_P:
+        return PROPOSAL, f"{region}; the model's best did not (the proposal has {chance})"
+    return PROPOSAL, f"{region}, with {chance}"
 
 
 def session_proposal(

@@ -39,7 +39,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from nmes.bayes import Proposal, RunObservation, model_prior, observation, propose
+from nmes.bayes import (
+    Proposal,
+    RunObservation,
+    model_prior,
+    observation,
+    proposal_preferred,
+    propose,
+)
 from nmes.control import RiseController, RiseGains
 from nmes.identification import IdentificationReport, TrainedModel, evaluate
 from nmes.identification.ensemble import ENSEMBLE_MEMBERS, ModelEnsemble
@@ -231,8 +238,8 @@ class SessionOutcome:
     comparison : the current-only model (later sessions with ``compare_current_only``).
     oracle : per reference, the run of the gains the IGA finds on the plant itself (with
         ``plant_oracle``), on a copy of the knee in the state of the real tuned run.
-    proposals : per reference, the Bayesian optimiser's proposal that gave the tuned gains
-        (``tuner="bayes"``, later sessions); empty otherwise.
+    proposals : per reference, the Bayesian optimiser's proposal (``tuner="bayes"``, later
+        sessions; empty otherwise); it gave the tuned gains where :func:`proposal_run`.
     ranking : per reference, the closed-loop ranking check (with ``ranking_sets``).
     elapsed_s : wall time of the session's computation (s); not part of the results.
     """
@@ -422,18 +429,27 @@ def _propose(ctx: _Context, ensemble: ModelEnsemble, tuning: dict[str, TuningRes
              past: Mapping[str, Sequence[RunObservation]], seed: int) -> dict[str, Proposal]:
     """The Bayesian optimiser's gains per reference (prior: this session's ensemble, its
     spread the prior's uncertainty; the IGA's candidates among the candidates). A reference
-    without a safe past run keeps the IGA's."""
+    without a safe past run has none; each proposal carries its assessment of the IGA's pick
+    (:func:`nmes.bayes.proposal_preferred` decides which is run, as in the clinic)."""
     out: dict[str, Proposal] = {}
     for i, ref in enumerate(REFERENCES):
         prior = model_prior(ensemble.narx, ref, ctx.condition, pw0_us=ctx.rho.rho_min_us,
                             pw_upper_us=ctx.pw_upper_us, duration_s=ctx.options.run_s)
         iga = np.array([c.gains.as_tuple() for c in tuning[ref].candidates])
         try:
-            out[ref] = propose(past.get(ref, ()), prior, session_index=ctx.session_index,
-                               box=tuning[ref].box, model_candidates=iga, seed=seed + i)
+            proposal = propose(past.get(ref, ()), prior, session_index=ctx.session_index,
+                               box=tuning[ref].box, model_candidates=iga, seed=seed + i,
+                               assess=iga[:1])
         except ValueError:  # no safe run to start from: the model's best stands
             continue
+        out[ref] = proposal
     return out
+
+
+def proposal_run(proposal: Proposal) -> bool:
+    """Whether the session ran ``proposal`` rather than the IGA's pick it assessed."""
+    return proposal_preferred(proposal, proposal.assessments[0] if proposal.assessments
+                              else None)
 
 
 def simulate_session(
@@ -513,7 +529,7 @@ def simulate_session(
     if opts.tuner == "bayes" and not first:
         proposals = _propose(ctx, ensemble, tuning, past_observations or {},
                              seeds["pipeline"])
-        tuned.update({ref: p.gains for ref, p in proposals.items()})
+        tuned.update({ref: p.gains for ref, p in proposals.items() if proposal_run(p)})
     comparison = None
     if not first and ident is not None:
         # the same pipeline on this session's identification run alone
@@ -542,7 +558,8 @@ def simulate_session(
                 comparison.ensemble, ref, "current_only", comparison.gains[ref], order,
                 knee=twin, simulated_angle_deg=comparison.tuning[ref].best.angle_deg)
         if gain_set == "tuned":
-            sim = None if ref in proposals else tuning[ref].best.angle_deg
+            sim = (None if ref in proposals and proposal_run(proposals[ref])
+                   else tuning[ref].best.angle_deg)
             runs.append(ctx.controlled(ensemble, ref, gain_set, tuned[ref], order,
                                        simulated_angle_deg=sim))
         else:

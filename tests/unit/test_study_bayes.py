@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nmes.bayes import SafetySettings, in_trust_region, scale
+from nmes.bayes import PROPOSAL_OVER_MODEL_P, SafetySettings, in_trust_region, scale
 from nmes.study import SessionOptions, SessionOutcome, SubjectSpec, simulate_subject, write_study
+from nmes.study.session import proposal_run
 from tests.unit.test_study import TINY_OPTIONS
 
 
@@ -32,14 +33,20 @@ def test_later_sessions_run_the_proposal_from_past_runs_within_their_trust_regio
     for o in outcomes[1:]:
         for ref, p in o.proposals.items():
             proposed += 1
-            assert o.tuned_gains[ref] == p.gains == o.run(ref, "tuned").gains
+            # the proposal is run only where the GPs prefer it to the IGA's pick they assessed
+            iga_pick = o.tuning[ref].best.gains
+            assert p.assessments[0].gains == iga_pick
+            ran = proposal_run(p)
+            assert ran == (p.assessments[0].p_proposal_better >= PROPOSAL_OVER_MODEL_P
+                           or (not p.assessments[0].safe and p.source == "acquisition"))
+            assert o.tuned_gains[ref] == (p.gains if ran else iga_pick) == o.run(ref, "tuned").gains
             past = evidence[ref]
             assert p.own_runs == len(past) == 2 * o.session_index
             safe = [x.gains for x in past if x.safe(SafetySettings())]
             box = o.tuning[ref].box
             z = scale(np.array(p.gains.as_tuple()), box)
             assert in_trust_region(z, scale(np.array(safe), box), p.settings["trust_radius"])[0]
-            # the tuned run is simulated with the proposal's gains, not the IGA's best
+            # the tuned run is simulated with the gains it ran
             assert o.run(ref, "tuned").simulated_angle_deg.shape == o.run(ref, "tuned") \
                 .recording.angle_deg.shape
         for ref, obs in o.observations().items():
@@ -56,7 +63,7 @@ def test_study_outputs_carry_the_proposals_and_the_learning_curve(
     later = doc["sessions"][1]
     assert later["bayes_proposals"]
     for ref, p in later["bayes_proposals"].items():
-        assert p["gains"] == later["tuned_gains"][ref] and p["own_runs"] == 2
+        assert (p["gains"] == later["tuned_gains"][ref]) == p["run"] and p["own_runs"] == 2
     assert [r["session"] for r in doc["headline"]["sine"]["by_session"]] == [1, 2, 3]
     assert "Learning curve, step reference" in paths["html"].read_text()
 
