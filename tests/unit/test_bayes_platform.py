@@ -6,7 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nmes.bayes import Proposal, SafetySettings, propose, unscale
+from nmes.bayes import (
+    PROPOSAL_OVER_MODEL_P,
+    Assessment,
+    Proposal,
+    SafetySettings,
+    proposal_preferred,
+    propose,
+    unscale,
+)
 from nmes.bayes.platform import (
     MODEL_BEST,
     PROPOSAL,
@@ -15,7 +23,7 @@ from nmes.bayes.platform import (
     run_evidence,
     session_proposal,
 )
-from nmes.control import RiseController
+from nmes.control import RiseController, RiseGains
 from nmes.plant import VirtualKnee
 from nmes.protocols import ControlledRun, execute
 from nmes.recordings import Recording
@@ -116,3 +124,38 @@ def test_session_proposal_on_a_model_from_stored_runs_of_a_virtual_knee():
         assert d["default"] in (PROPOSAL, MODEL_BEST)
     else:
         assert sp.proposal is None and d["default"] == MODEL_BEST
+
+
+def test_a_gain_set_judged_against_itself_has_even_odds_and_a_worse_one_favours_the_proposal():
+    patient = Patient()
+    obs = [patient.run(unscale(z, DEFAULT_BOX)[0], 0) for z in START]
+    first = propose(obs, biased_prior(), session_index=1, seed=3)
+    worst_run = max(obs, key=lambda o: o.rmse_deg).gains
+    again = propose(obs, biased_prior(), session_index=1, seed=3,
+                    assess=np.vstack((first.gains.as_tuple(), worst_run)))
+    assert again.gains == first.gains  # assessing draws nothing: the same proposal
+    itself, worse = again.assessments
+    assert itself.p_proposal_better == pytest.approx(0.5)
+    assert worse.p_proposal_better is not None and worse.p_proposal_better > 0.5
+    assert again.to_dict()["assessments"][1]["p_proposal_better"] == worse.p_proposal_better
+
+
+def _judged(p_better: float, *, best_safe: bool = True, source: str = "acquisition") -> Proposal:
+    best = Assessment(RiseGains(2.0, 3.0, 25.0, 4.0), 4.7, (1.9, 11.8), 4.5, 0.01, 0.0,
+                      best_safe, best_safe, 2, p_better)
+    return Proposal(RiseGains(2.5, 3.5, 28.0, 4.2), source, 3.4, (2.1, 5.6), 4.0, 0.01, 0.02,
+                    0.05, 6, 0, 500, 420, 0.3, {}, runs_near=3, centred_on_own=True,
+                    assessments=(best,))
+
+
+def test_the_page_and_the_study_run_the_proposal_only_when_the_gps_clearly_prefer_it():
+    assert proposal_preferred(_judged(0.9), _judged(0.9).assessments[0])
+    assert default_choice(_judged(0.9))[0] == PROPOSAL
+    default, why = default_choice(_judged(0.6))
+    assert default == MODEL_BEST and "60%" in why and f"{PROPOSAL_OVER_MODEL_P:.0%}" in why
+    # a model's best that the patient's runs call unsafe gives way to a safe proposal ...
+    assert default_choice(_judged(0.6, best_safe=False))[0] == PROPOSAL
+    # ... but not to a repeat of the best run when nothing safe was found
+    assert default_choice(_judged(0.6, best_safe=False, source="best_observed"))[0] == MODEL_BEST
+    # nothing to compare with: the proposal stands
+    assert proposal_preferred(_judged(0.6), None)
