@@ -468,18 +468,20 @@ def _assess(models: _Models, prior: PriorFn, gains: FloatArray, centres: FloatAr
 
 PROPOSAL_OVER_MODEL_P = 0.8
 """The proposal replaces the model's best (the IGA's pick on the session's model) only when the
-GPs give it at least this probability of a lower RMSE, or when the model's best is not safe
-and the proposal is: a run is a patient's therapy, and an exploratory proposal cost runs in the
-paired study (docs/bayes.md)."""
+GPs give it at least this probability of a lower RMSE: a run is a patient's therapy, and
+exploratory proposals cost runs in the paired study (docs/bayes.md)."""
 
 
 def proposal_preferred(proposal: Proposal, model_best: Assessment | None) -> bool:
     """Whether ``proposal`` should be run instead of ``model_best`` (its assessment by the same
-    GPs; None: nothing to compare, the proposal stands). Chosen a priori, not fitted to a
-    plant: see :data:`PROPOSAL_OVER_MODEL_P`."""
+    GPs; None: nothing to compare, the proposal stands): :data:`PROPOSAL_OVER_MODEL_P`.
+
+    The model's best judged unsafe on the patient's runs is not a reason on its own: on the
+    design family (VirtualKnee) the 7 proposals run for that reason alone were all worse than
+    the model's best in the paired sessions (docs/bayes.md); the page shows P(rides the PW
+    bound) of both, and the bridge's rules hold whatever is run.
+    """
     if model_best is None or model_best.p_proposal_better is None:
-        return True
-    if not model_best.safe and proposal.source == "acquisition":
         return True
     return model_best.p_proposal_better >= PROPOSAL_OVER_MODEL_P
 

@@ -165,8 +165,6 @@ def default_choice(proposal: Proposal | None) -> tuple[str, str]:
               f"({PROPOSAL_OVER_MODEL_P:.0%} needed)")
     if not proposal_preferred(proposal, best):
         return MODEL_BEST, f"the patient's runs give the proposal only {chance}"
-    if best.p_proposal_better < PROPOSAL_OVER_MODEL_P:
-        return PROPOSAL, f"{region}; the model's best did not (the proposal has {chance})"
     return PROPOSAL, f"{region}, with {chance}"
 
 

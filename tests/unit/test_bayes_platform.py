@@ -140,10 +140,10 @@ def test_a_gain_set_judged_against_itself_has_even_odds_and_a_worse_one_favours_
     assert again.to_dict()["assessments"][1]["p_proposal_better"] == worse.p_proposal_better
 
 
-def _judged(p_better: float, *, best_safe: bool = True, source: str = "acquisition") -> Proposal:
+def _judged(p_better: float, *, best_safe: bool = True) -> Proposal:
     best = Assessment(RiseGains(2.0, 3.0, 25.0, 4.0), 4.7, (1.9, 11.8), 4.5, 0.01, 0.0,
                       best_safe, best_safe, 2, p_better)
-    return Proposal(RiseGains(2.5, 3.5, 28.0, 4.2), source, 3.4, (2.1, 5.6), 4.0, 0.01, 0.02,
+    return Proposal(RiseGains(2.5, 3.5, 28.0, 4.2), "acquisition", 3.4, (2.1, 5.6), 4.0, 0.01, 0.02,
                     0.05, 6, 0, 500, 420, 0.3, {}, runs_near=3, centred_on_own=True,
                     assessments=(best,))
 
@@ -153,9 +153,7 @@ def test_the_page_and_the_study_run_the_proposal_only_when_the_gps_clearly_prefe
     assert default_choice(_judged(0.9))[0] == PROPOSAL
     default, why = default_choice(_judged(0.6))
     assert default == MODEL_BEST and "60%" in why and f"{PROPOSAL_OVER_MODEL_P:.0%}" in why
-    # a model's best that the patient's runs call unsafe gives way to a safe proposal ...
-    assert default_choice(_judged(0.6, best_safe=False))[0] == PROPOSAL
-    # ... but not to a repeat of the best run when nothing safe was found
-    assert default_choice(_judged(0.6, best_safe=False, source="best_observed"))[0] == MODEL_BEST
+    # the model's best judged unsafe on the patient's runs is not a reason on its own
+    assert default_choice(_judged(0.6, best_safe=False))[0] == MODEL_BEST
     # nothing to compare with: the proposal stands
     assert proposal_preferred(_judged(0.6), None)

@@ -37,8 +37,7 @@ def test_later_sessions_run_the_proposal_from_past_runs_within_their_trust_regio
             iga_pick = o.tuning[ref].best.gains
             assert p.assessments[0].gains == iga_pick
             ran = proposal_run(p)
-            assert ran == (p.assessments[0].p_proposal_better >= PROPOSAL_OVER_MODEL_P
-                           or (not p.assessments[0].safe and p.source == "acquisition"))
+            assert ran == (p.assessments[0].p_proposal_better >= PROPOSAL_OVER_MODEL_P)
             assert o.tuned_gains[ref] == (p.gains if ran else iga_pick) == o.run(ref, "tuned").gains
             past = evidence[ref]
             assert p.own_runs == len(past) == 2 * o.session_index
