@@ -17,9 +17,11 @@ Which stored runs are evidence (:func:`run_evidence`, docs/bayes.md "In the plat
 
 Which gains the page preselects (:func:`default_choice`): the proposal, when its trust region
 is centred on this patient's own safe runs (it was then checked against the patient's runs:
-within the trust radius of a gain set that ran safely, P(NC) and P(at the bound) each <= 5 %);
-otherwise (no safe own run yet: a cold start from the population) the model's best, the
-paper's choice. The clinician may pick either.
+within the trust radius of a gain set that ran safely, P(NC) and P(at the bound) each <= 5 %)
+and the same GPs give it at least :data:`~nmes.bayes.optimiser.PROPOSAL_OVER_MODEL_P` chance
+of a lower RMSE than the model's best; otherwise (a cold start from the population, or no
+clear evidence for the proposal) the model's best, the paper's choice. The clinician may pick
+either.
 """
 
 from __future__ import annotations
