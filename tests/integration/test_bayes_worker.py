@@ -11,7 +11,7 @@ from sqlalchemy import select
 from backend.errors import InvalidError
 from backend.models import Job, Run, TherapySession, TuningRecord
 from backend.services import evidence, jobs, modeling
-from nmes.bayes import in_trust_region, scale
+from nmes.bayes import PROPOSAL_OVER_MODEL_P, in_trust_region, scale
 from nmes.tuning import SPEC_BOX
 from tests.integration import seeding
 from tests.integration.stack import Stack
@@ -67,8 +67,11 @@ def test_next_session_job_proposes_from_the_patients_runs_and_the_clinics(stack:
             cand = t.candidates[i]
             assert cand["source"] == modeling.PROPOSAL_SOURCE
             assert len(cand["response"]["angle_deg"]) == len(t.settings["t_s"])
-            # rests on this patient's safe runs: the proposal is the page's default
-            assert bay["proposal"]["centred_on_own"] and bay["default_index"] == i
+            # rests on this patient's safe runs: the proposal is the page's default when the
+            # GPs give it a clear chance to beat the model's best (index 0), else that one is
+            p_better = bay["model_best"]["p_proposal_better"]
+            assert bay["proposal"]["centred_on_own"] and 0 <= p_better <= 1
+            assert bay["default_index"] == (i if p_better >= PROPOSAL_OVER_MODEL_P else 0)
             g = np.array([cand["gains"][k] for k in ("alpha1", "alpha2", "ks", "beta")])
             ran = np.array([[r.alpha1, r.alpha2, r.ks, r.beta] for r in mine])
             assert in_trust_region(scale(g, SPEC_BOX), scale(ran, SPEC_BOX),
