@@ -472,18 +472,18 @@ GPs give it at least this probability of a lower RMSE: a run is a patient's ther
 exploratory proposals cost runs in the paired study (docs/bayes.md)."""
 
 
-def proposal_preferred(proposal: Proposal, model_best: Assessment | None) -> bool:
-    """Whether ``proposal`` should be run instead of ``model_best`` (its assessment by the same
-    GPs; None: nothing to compare, the proposal stands): :data:`PROPOSAL_OVER_MODEL_P`.
+def proposal_preferred(proposal: Proposal) -> bool:
+    """Whether ``proposal`` should be run instead of the model's best, its first assessed gain
+    set (``assess`` of :func:`propose`; none assessed: nothing to compare, the proposal
+    stands): :data:`PROPOSAL_OVER_MODEL_P`.
 
     The model's best judged unsafe on the patient's runs is not a reason on its own: on the
     design family (VirtualKnee) the 7 proposals run for that reason alone were all worse than
     the model's best in the paired sessions (docs/bayes.md); the page shows P(rides the PW
     bound) of both, and the bridge's rules hold whatever is run.
     """
-    if model_best is None or model_best.p_proposal_better is None:
-        return True
-    return model_best.p_proposal_better >= PROPOSAL_OVER_MODEL_P
+    p_better = proposal.assessments[0].p_proposal_better if proposal.assessments else None
+    return p_better is None or p_better >= PROPOSAL_OVER_MODEL_P
 
 
 REFINE_TOP = 8

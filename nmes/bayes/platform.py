@@ -158,14 +158,14 @@ def default_choice(proposal: Proposal | None) -> tuple[str, str]:
     if not proposal.centred_on_own:
         return MODEL_BEST, ("cold start: the proposal rests on the clinic's other patients "
                             "only, not on a safe run of this patient")
-    best = proposal.assessments[0] if proposal.assessments else None
     region = ("the proposal lies within the trust region of this patient's safe runs and "
               "passed the safety thresholds on them")
-    if best is None or best.p_proposal_better is None:
+    p_better = proposal.assessments[0].p_proposal_better if proposal.assessments else None
+    if p_better is None:
         return PROPOSAL, region
-    chance = (f"a {best.p_proposal_better:.0%} chance of a lower RMSE than the model's best "
+    chance = (f"a {p_better:.0%} chance of a lower RMSE than the model's best "
               f"({PROPOSAL_OVER_MODEL_P:.0%} needed)")
-    if not proposal_preferred(proposal, best):
+    if not proposal_preferred(proposal):
         return MODEL_BEST, f"the patient's runs give the proposal only {chance}"
     return PROPOSAL, f"{region}, with {chance}"
 

@@ -239,7 +239,8 @@ class SessionOutcome:
     oracle : per reference, the run of the gains the IGA finds on the plant itself (with
         ``plant_oracle``), on a copy of the knee in the state of the real tuned run.
     proposals : per reference, the Bayesian optimiser's proposal (``tuner="bayes"``, later
-        sessions; empty otherwise); it gave the tuned gains where :func:`proposal_run`.
+        sessions; empty otherwise); it gave the tuned gains where
+        :func:`nmes.bayes.proposal_preferred`.
     ranking : per reference, the closed-loop ranking check (with ``ranking_sets``).
     elapsed_s : wall time of the session's computation (s); not part of the results.
     """
@@ -446,12 +447,6 @@ def _propose(ctx: _Context, ensemble: ModelEnsemble, tuning: dict[str, TuningRes
     return out
 
 
-def proposal_run(proposal: Proposal) -> bool:
-    """Whether the session ran ``proposal`` rather than the IGA's pick it assessed."""
-    return proposal_preferred(proposal, proposal.assessments[0] if proposal.assessments
-                              else None)
-
-
 def simulate_session(
     knee: Plant, *, subject: str, session_index: int,
     past_runs: Sequence[HistoryRun] = (), seed: int = 0,
@@ -529,7 +524,7 @@ def simulate_session(
     if opts.tuner == "bayes" and not first:
         proposals = _propose(ctx, ensemble, tuning, past_observations or {},
                              seeds["pipeline"])
-        tuned.update({ref: p.gains for ref, p in proposals.items() if proposal_run(p)})
+        tuned.update({ref: p.gains for ref, p in proposals.items() if proposal_preferred(p)})
     comparison = None
     if not first and ident is not None:
         # the same pipeline on this session's identification run alone
@@ -558,7 +553,7 @@ def simulate_session(
                 comparison.ensemble, ref, "current_only", comparison.gains[ref], order,
                 knee=twin, simulated_angle_deg=comparison.tuning[ref].best.angle_deg)
         if gain_set == "tuned":
-            sim = (None if ref in proposals and proposal_run(proposals[ref])
+            sim = (None if ref in proposals and proposal_preferred(proposals[ref])
                    else tuning[ref].best.angle_deg)
             runs.append(ctx.controlled(ensemble, ref, gain_set, tuned[ref], order,
                                        simulated_angle_deg=sim))

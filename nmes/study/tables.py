@@ -16,9 +16,10 @@ from typing import Any
 
 import numpy as np
 
+from nmes.bayes import proposal_preferred
 from nmes.control import RiseGains
 from nmes.study.prediction import trajectory_rmse_deg
-from nmes.study.session import REFERENCES, RunOutcome, SessionOutcome, proposal_run, run_order
+from nmes.study.session import REFERENCES, RunOutcome, SessionOutcome, run_order
 from nmes.tuning import GAIN_NAMES
 
 Summary = dict[str, Any]
@@ -110,7 +111,7 @@ def session_summary(outcome: SessionOutcome) -> Summary:
                          else {ref: run_summary(r) for ref, r in o.oracle.items()}),
         "ranking": (None if o.ranking is None
                     else {ref: r.to_dict() for ref, r in o.ranking.items()}),
-        "bayes_proposals": {ref: {**p.to_dict(), "run": proposal_run(p)}
+        "bayes_proposals": {ref: {**p.to_dict(), "run": proposal_preferred(p)}
                             for ref, p in o.proposals.items()},
         "elapsed_s": o.elapsed_s,
     }

@@ -3,6 +3,8 @@ proposal with the model's best judged by the same GPs, and which one the page pr
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -149,11 +151,11 @@ def _judged(p_better: float, *, best_safe: bool = True) -> Proposal:
 
 
 def test_the_page_and_the_study_run_the_proposal_only_when_the_gps_clearly_prefer_it():
-    assert proposal_preferred(_judged(0.9), _judged(0.9).assessments[0])
+    assert proposal_preferred(_judged(0.9))
     assert default_choice(_judged(0.9))[0] == PROPOSAL
     default, why = default_choice(_judged(0.6))
     assert default == MODEL_BEST and "60%" in why and f"{PROPOSAL_OVER_MODEL_P:.0%}" in why
     # the model's best judged unsafe on the patient's runs is not a reason on its own
     assert default_choice(_judged(0.6, best_safe=False))[0] == MODEL_BEST
     # nothing to compare with: the proposal stands
-    assert proposal_preferred(_judged(0.6), None)
+    assert proposal_preferred(replace(_judged(0.6), assessments=()))

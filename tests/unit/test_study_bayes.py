@@ -9,9 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nmes.bayes import PROPOSAL_OVER_MODEL_P, SafetySettings, in_trust_region, scale
+from nmes.bayes import (
+    PROPOSAL_OVER_MODEL_P,
+    SafetySettings,
+    in_trust_region,
+    proposal_preferred,
+    scale,
+)
 from nmes.study import SessionOptions, SessionOutcome, SubjectSpec, simulate_subject, write_study
-from nmes.study.session import proposal_run
 from tests.unit.test_study import TINY_OPTIONS
 
 
@@ -36,7 +41,7 @@ def test_later_sessions_run_the_proposal_from_past_runs_within_their_trust_regio
             # the proposal is run only where the GPs prefer it to the IGA's pick they assessed
             iga_pick = o.tuning[ref].best.gains
             assert p.assessments[0].gains == iga_pick
-            ran = proposal_run(p)
+            ran = proposal_preferred(p)
             assert ran == (p.assessments[0].p_proposal_better >= PROPOSAL_OVER_MODEL_P)
             assert o.tuned_gains[ref] == (p.gains if ran else iga_pick) == o.run(ref, "tuned").gains
             past = evidence[ref]
