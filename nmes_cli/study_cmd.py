@@ -152,6 +152,7 @@ def run(args: argparse.Namespace) -> int:
                  f" (tuned / plant-tuned {_fmt(d['ratio_tuned_to_oracle'])})"
                  if "plant_oracle" in d else "")
               + f"; median ranking Spearman {_fmt(d['prediction']['median_spearman'])}"
+              f" (model's RMSE {_fmt(d['prediction']['median_spearman_rmse'])})"
               f" over {d['prediction']['tunings_checked']} tunings")
     print(f"wrote {paths['markdown']}, {paths['json']}, {paths['html']} "
           f"({study.elapsed_s:.0f} s, {study.workers} workers)")

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import copy
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -80,7 +80,7 @@ from nmes.study.cohort import (
     empirical_gains,
     session_seeds,
 )
-from nmes.study.prediction import RankingCheck, ranking_check
+from nmes.study.prediction import ModelView, RankingCheck, ranking_check
 from nmes.tuning import (
     UNCERTAINTY_K,
     GainBox,
@@ -393,15 +393,16 @@ def _prepare(history: Sequence[HistoryRun], ctx: _Context, preset: str, seed: in
     return prepared
 
 
-def _tuner_cost(ctx: _Context, model: ModelEnsemble, reference: str
-                ) -> Callable[[FloatArray], FloatArray]:
-    """What the tuner says of gain sets (B, 4) on the session's model: its robust cost."""
-    def cost(gains: FloatArray) -> FloatArray:
-        return simulate_gains(model.narx, gains, reference, ctx.condition,
-                              pw0_us=ctx.rho.rho_min_us, pw_upper_us=ctx.pw_upper_us,
-                              duration_s=ctx.options.run_s, box=ctx.boxes[reference],
-                              uncertainty_k=ctx.options.uncertainty_k).cost
-    return cost
+def _model_view(ctx: _Context, model: ModelEnsemble, reference: str) -> ModelView:
+    """What the session's model says of gain sets (B, 4): the tuner's robust cost and the
+    members' mean simulated RMSE."""
+    def view(gains: FloatArray) -> tuple[FloatArray, FloatArray]:
+        sim = simulate_gains(model.narx, gains, reference, ctx.condition,
+                             pw0_us=ctx.rho.rho_min_us, pw_upper_us=ctx.pw_upper_us,
+                             duration_s=ctx.options.run_s, box=ctx.boxes[reference],
+                             uncertainty_k=ctx.options.uncertainty_k)
+        return sim.cost, sim.mean_of("rmse_deg")
+    return view
 
 
 def _plant_oracle(ctx: _Context, model: ModelEnsemble, reference: str, order: int,
@@ -541,7 +542,7 @@ def simulate_session(
     for order, (ref, gain_set) in enumerate(run_order(session_index)):
         if gain_set == "tuned" and ranking is not None:  # on copies: the session is unchanged
             ranking[ref] = ranking_check(
-                _tuner_cost(ctx, ensemble, ref), knee, reference=ref, condition=condition,
+                _model_view(ctx, ensemble, ref), knee, reference=ref, condition=condition,
                 rho_min_us=rho.rho_min_us, pw_upper_us=ctx.pw_upper_us, box=tuning[ref].box,
                 seed=[seeds["oracle"], 3, REFERENCES.index(ref)], n_sets=opts.ranking_sets,
                 duration_s=opts.run_s)

@@ -329,17 +329,19 @@ def _by_session(sessions: Sequence[Summary], ref: str) -> list[dict[str, Any]]:
 
 
 def _prediction(sessions: Sequence[Summary], ref: str) -> dict[str, Any]:
-    """Closed-loop prediction quality of the tunings of ``ref``: the median Spearman of the
-    ranking checks, and the medians over the tuned runs of the model-vs-real errors."""
-    rho = [s["ranking"][ref]["spearman"] for s in sessions
-           if s.get("ranking") and ref in s["ranking"]]
+    """Closed-loop prediction quality of the tunings of ``ref``: the median Spearmans of the
+    ranking checks (the tuner's cost, the model's RMSE), and the medians over the tuned runs
+    of the model-vs-real errors."""
+    checks = [s["ranking"][ref] for s in sessions if s.get("ranking") and ref in s["ranking"]]
     tuned = [s["runs"][ref]["tuned"] for s in sessions if "tuned" in s["runs"].get(ref, {})]
 
     def median(values: Iterable[float | None]) -> float | None:
         ok = [float(v) for v in values if v is not None]
         return float(np.median(ok)) if ok else None
 
-    return {"tunings_checked": len(rho), "median_spearman": median(rho),
+    return {"tunings_checked": len(checks),
+            "median_spearman": median(c["spearman"] for c in checks),
+            "median_spearman_rmse": median(c.get("spearman_rmse") for c in checks),
             "median_sim_vs_real_rmse_deg": median(t.get("sim_vs_real_rmse_deg") for t in tuned),
             "median_abs_rmse_error_deg": median(t.get("abs_rmse_error_deg") for t in tuned)}
 
@@ -359,13 +361,15 @@ def headline_rows(h: dict[str, dict[str, Any]]) -> list[list[str]]:
                      fmt(d["ratio_tuned_to_empirical"], 2), f"{e['nc']}/{e['runs']}",
                      f"{t['nc']}/{t['runs']}", fmt(d.get("ratio_tuned_to_oracle"), 2),
                      fmt(d["prediction"]["median_spearman"], 2),
+                     fmt(d["prediction"].get("median_spearman_rmse"), 2),
                      fmt(d["prediction"]["median_sim_vs_real_rmse_deg"], 2)])
     return rows
 
 
 HEADLINE_HEADER = ["reference", "empirical RMSE mean (std, deg)", "tuned RMSE mean (std, deg)",
                    "tuned / empirical", "empirical NC", "tuned NC", "tuned / plant-tuned",
-                   "median ranking Spearman", "median sim vs real (deg)"]
+                   "median ranking Spearman (tuner's cost)",
+                   "median ranking Spearman (model's RMSE)", "median sim vs real (deg)"]
 
 
 ORACLE_HEADER = ["Ind.", "Sess.", "sine empirical (deg)", "sine tuned on model (deg)",

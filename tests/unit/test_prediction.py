@@ -38,6 +38,12 @@ def test_ranking_check_runs_on_copies_and_is_reported() -> None:
         assert np.all(np.isfinite(check.plant_cost)) and np.all(check.plant_cost > 0)
         assert check.spearman == pytest.approx(spearman_corr(check.model_cost, check.plant_cost),
                                                nan_ok=True)
+        # the model's own RMSE ranking: the members' mean RMSE against each copy's RMSE
+        assert np.all(check.plant_rmse_deg > 0) and np.all(check.plant_rmse_deg <= check.plant_cost)
+        ok = np.isfinite(check.model_rmse_deg)
+        if ok.sum() >= 2:
+            assert check.spearman_rmse == pytest.approx(
+                spearman_corr(check.model_rmse_deg[ok], check.plant_rmse_deg[ok]), nan_ok=True)
     summary = session_summary(checked)
     assert summary["ranking"]["step"]["n"] == 4
     tuned = summary["runs"]["sine"]["tuned"]
@@ -45,3 +51,6 @@ def test_ranking_check_runs_on_copies_and_is_reported() -> None:
     head = tables.headline([summary])
     assert head["sine"]["prediction"]["tunings_checked"] == 1
     assert head["sine"]["prediction"]["median_spearman"] == summary["ranking"]["sine"]["spearman"]
+    assert (head["sine"]["prediction"]["median_spearman_rmse"]
+            == summary["ranking"]["sine"]["spearman_rmse"])
+    assert summary["ranking"]["sine"]["sets"][0]["plant_rmse_deg"] > 0
