@@ -209,6 +209,7 @@ class RiseControllerBatch:
         """Forget the run for every row."""
         n = self.gains.shape[0]
         self._started = np.zeros(n, dtype=bool)
+        self._all_started = False
         self._e1_prev = np.zeros(n)
         self._d_prev = np.zeros(n)
         self._v_prev = np.zeros(n)
@@ -221,17 +222,30 @@ class RiseControllerBatch:
         exactly as :meth:`RiseController.step` does.
         """
         with np.errstate(over="ignore", invalid="ignore"):
-            e1 = np.broadcast_to(np.asarray(theta_d_rad, dtype=np.float64)
-                                 - np.asarray(theta_rad, dtype=np.float64), self._v_prev.shape)
-            e1_prev = np.where(self._started, self._e1_prev, e1)
-            e2_0 = np.where(self._started, self._e2_0, self.alpha1 * e1)
+            e1 = np.asarray(theta_d_rad, dtype=np.float64) - np.asarray(theta_rad,
+                                                                        dtype=np.float64)
+            if e1.shape != self._v_prev.shape:
+                e1 = np.broadcast_to(e1, self._v_prev.shape)
+            if self._all_started:  # the common case: no row's first sample, no np.where
+                e1_prev, e2_0 = self._e1_prev, self._e2_0
+            else:
+                e1_prev = np.where(self._started, self._e1_prev, e1)
+                e2_0 = np.where(self._started, self._e2_0, self.alpha1 * e1)
             d, _e2, v, u = rise_law(
                 e1, e1_prev, self._d_prev, self._v_prev, e2_0,
                 self.alpha1, self.alpha2, self.ks, self.beta, self.ts_s, self.tau_s,
             )
             ok = np.isfinite(u)
+            if ok.all():  # every row advances: the same values as the masked update below
+                pw = deliver_pw(self.pw0_us, u, self.pw_upper_us)
+                self._e1_prev, self._e2_0, self._d_prev, self._v_prev = e1, e2_0, d, v
+                if not self._all_started:
+                    self._started = np.ones_like(self._started)
+                    self._all_started = True
+                return np.asarray(pw, dtype=np.float64)
             pw = deliver_pw(self.pw0_us, np.where(ok, u, 0.0), self.pw_upper_us)
         self._started = self._started | ok
+        self._all_started = bool(self._started.all())
         self._e1_prev = np.where(ok, e1, self._e1_prev)
         self._e2_0 = np.where(ok, e2_0, self._e2_0)
         self._d_prev = np.where(ok, d, self._d_prev)

@@ -17,7 +17,9 @@ Two paths compute the same loop:
 - the **reference path** (``fast=False``) advances :class:`nmes.control.RiseControllerBatch`
   (the same :func:`nmes.control.rise_law` and :func:`nmes.control.deliver_pw` as the bridge's
   real-time controller) and :meth:`nmes.narx.NarxMlp.predict`, in float64. Its trajectory equals
-  a scalar :class:`~nmes.control.RiseController` driving the model tick by tick.
+  a scalar :class:`~nmes.control.RiseController` driving the model tick by tick. An ensemble's
+  members run in one pass (:func:`simulate_closed_loop_models`: one controller batch of all
+  members' rows, each member predicting its own), to the bit what one call per member gives.
 - the **fast path** (``fast=True``) is a numba kernel, parallel over candidate gain sets, that
   compiles the same ``rise_law`` and ``deliver_pw`` but steps the model in float32 with a
   rational tanh. The sign term amplifies rounding, so its costs differ from the reference path's
@@ -34,6 +36,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -190,37 +193,78 @@ def _simulate_reference(
     model: NarxMlp, gains: FloatArray, ref_deg: FloatArray, pw0_us: float, pw_upper_us: float,
     ts_s: float, tau_s: float, ratio: int,
 ) -> tuple[FloatArray, FloatArray]:
-    b, n = gains.shape[0], ref_deg.size
-    ctrl = RiseControllerBatch(gains, pw0_us=pw0_us, pw_upper_us=pw_upper_us, ts_s=ts_s,
-                               tau_s=tau_s)
+    return _simulate_reference_models([model], gains, ref_deg, pw0_us, pw_upper_us, ts_s,
+                                      tau_s, ratio)[0]
+
+
+def _simulate_reference_models(
+    models: Sequence[NarxMlp], gains: FloatArray, ref_deg: FloatArray, pw0_us: float,
+    pw_upper_us: float, ts_s: float, tau_s: float, ratio: int,
+) -> list[tuple[FloatArray, FloatArray]]:
+    """The reference path of the same gain sets on K models at once (same Ts).
+
+    One controller batch holds the K x B rows (model k's rows are block k), so the law's
+    per-tick numpy calls are paid once per tick, not K times; each model predicts its own
+    block from its own regressors. Elementwise float64 arithmetic does not depend on the
+    batch, so every block equals that model's run alone, to the bit.
+    """
+    b, n, k_models = gains.shape[0], ref_deg.size, len(models)
+    ctrl = RiseControllerBatch(np.tile(gains, (k_models, 1)), pw0_us=pw0_us,
+                               pw_upper_us=pw_upper_us, ts_s=ts_s, tau_s=tau_s)
     ref_rad = np.deg2rad(ref_deg)
     # Regressor columns: PW(j-1) .. PW(j-m), then theta(j-1) .. theta(j-n); at rest, all 0;
     # then the run time of instant j for a model with a time input.
-    x = np.zeros((b, model.n_inputs))
-    m = model.pw_lags
-    n_lag = m + model.angle_lags
-    theta = np.zeros(b)
-    angle = np.empty((b, n))
-    pw_out = np.empty((b, n))
+    xs = [np.zeros((b, model.n_inputs)) for model in models]
+    theta = np.zeros(k_models * b)
+    angle = np.empty((k_models * b, n))
+    pw_out = np.empty((k_models * b, n))
     with np.errstate(all="ignore"):
         for k in range(n):
             at_model_instant = k % ratio == 0
             if at_model_instant and k > 0:
                 # x holds PW(j-1..) and theta(j-1..): predict theta(j)
-                if model.time_input:
-                    x[:, -1] = (k // ratio) * model.ts_s
-                theta = model.predict(x)
+                for i, (model, x) in enumerate(zip(models, xs, strict=True)):
+                    if model.time_input:
+                        x[:, -1] = (k // ratio) * model.ts_s
+                    theta[i * b:(i + 1) * b] = model.predict(x)
                 theta[~(np.abs(theta) <= DIVERGED_DEG)] = np.nan
             angle[:, k] = theta
             pw = ctrl.step(ref_rad[k], np.deg2rad(theta))
             pw_out[:, k] = pw
             if at_model_instant:
                 # Shift in the regressors of the next model step: PW(j) and theta(j).
-                x[:, 1:m] = x[:, 0:m - 1]
-                x[:, 0] = pw
-                x[:, m + 1:n_lag] = x[:, m:n_lag - 1]
-                x[:, m] = theta
-    return angle, pw_out
+                for i, (model, x) in enumerate(zip(models, xs, strict=True)):
+                    m, n_lag = model.pw_lags, model.pw_lags + model.angle_lags
+                    x[:, 1:m] = x[:, 0:m - 1]
+                    x[:, 0] = pw[i * b:(i + 1) * b]
+                    x[:, m + 1:n_lag] = x[:, m:n_lag - 1]
+                    x[:, m] = theta[i * b:(i + 1) * b]
+    return [(angle[i * b:(i + 1) * b], pw_out[i * b:(i + 1) * b]) for i in range(k_models)]
+
+
+def simulate_closed_loop_models(
+    models: Sequence[NarxMlp], gains: npt.ArrayLike, reference: Reference | str,
+    condition: Condition | str = Condition.HEALTHY, *, pw0_us: float, pw_upper_us: float,
+    ts_s: float = DEFAULT_TS_S, tau_s: float = DEFAULT_TAU_S, duration_s: float | None = None,
+) -> list[ClosedLoopResult]:
+    """:func:`simulate_closed_loop` on the reference path for each of ``models`` (an ensemble):
+    the same results as one call per model, in one pass over the run's ticks.
+
+    Models of different sample times are run apart (one pass per sample time).
+    """
+    if not models:
+        raise ValueError("simulate_closed_loop_models needs at least one model")
+    g = _check_gains(gains)
+    check_bounds(pw0_us, pw_upper_us, ts_s, tau_s)
+    t, ref = reference_trajectory(reference, condition, ts_s=ts_s, duration_s=duration_s)
+    ratios = [model_ratio(m, ts_s) for m in models]
+    out: dict[int, tuple[FloatArray, FloatArray]] = {}
+    for ratio in dict.fromkeys(ratios):
+        idx = [i for i, r in enumerate(ratios) if r == ratio]
+        runs = _simulate_reference_models([models[i] for i in idx], g, ref, float(pw0_us),
+                                          float(pw_upper_us), float(ts_s), float(tau_s), ratio)
+        out.update(zip(idx, runs, strict=True))
+    return [ClosedLoopResult(t, ref, out[i][0], out[i][1], g, False) for i in range(len(models))]
 
 
 # --- fast path -------------------------------------------------------------------------------

@@ -48,6 +48,7 @@ from nmes.simulation import (
     CostBreakdown,
     result_cost,
     simulate_closed_loop,
+    simulate_closed_loop_models,
     transient_s_of,
 )
 
@@ -397,8 +398,7 @@ class Objective:
     def resimulate(self, genes: npt.ArrayLike) -> EnsembleSimulation:
         """Reference-path trajectories and costs of the rows of ``genes`` on every model."""
         g = np.atleast_2d(np.asarray(genes, dtype=np.float64))
-        results = [simulate_closed_loop(m, g, self.reference, fast=False, **self.sim_kwargs)
-                   for m in self.models]
+        results = simulate_closed_loop_models(self.models, g, self.reference, **self.sim_kwargs)
         self.reference_evaluations += g.shape[0]
         return EnsembleSimulation(results, [self._cost(r) for r in results],
                                   self.uncertainty_k)

@@ -23,6 +23,7 @@ from nmes.simulation import (
     reference_trajectory,
     result_cost,
     simulate_closed_loop,
+    simulate_closed_loop_models,
     transient_s_of,
 )
 
@@ -182,6 +183,32 @@ def _diverging_model() -> NarxMlp:
     # residual model that adds about 1 deg per model step whatever the input: leaves +-180 deg
     return NarxMlp(1, 1, 0.02, w1=np.zeros((2, 2)), b1=np.zeros(2), w2=np.zeros(2), b2=1.0,
                    x_mean=np.zeros(2), x_std=np.ones(2), y_mean=0.0, y_std=1.0, residual=True)
+
+
+@pytest.mark.parametrize("reference", ["sine", "step"])
+def test_ensemble_reference_path_equals_one_run_per_model(reference: str) -> None:
+    # members of other lags, a time input, another sample time (its own pass) and one that
+    # diverges: each block of the one-pass run must equal that model's own run to the bit
+    fine = first_order_model(seed=3)
+    fine = NarxMlp(**{**fine.to_arrays(), "ts_s": 0.01})
+    models = [first_order_model(seed=0), _diverging_model(),
+              first_order_model(seed=1, pw_lags=2, angle_lags=3, time_input=True), fine,
+              first_order_model(seed=2, pw_lags=3, angle_lags=2, residual=True)]
+    together = simulate_closed_loop_models(models, EMPIRICAL_GAINS, reference, pw0_us=PW0_US,
+                                           pw_upper_us=PW_UPPER_US, duration_s=12.0)
+    assert len(together) == len(models)
+    for model, res in zip(models, together, strict=True):
+        alone = simulate_closed_loop(model, EMPIRICAL_GAINS, reference, pw0_us=PW0_US,
+                                     pw_upper_us=PW_UPPER_US, duration_s=12.0)
+        np.testing.assert_array_equal(res.angle_deg, alone.angle_deg)
+        np.testing.assert_array_equal(res.pw_us, alone.pw_us)
+        np.testing.assert_array_equal(res.t_s, alone.t_s)
+        assert not res.fast
+    assert np.isnan(together[1].angle_deg[:, -1]).all()  # the diverging member did diverge
+    assert np.ptp(together[0].angle_deg) > 10
+    with pytest.raises(ValueError, match="at least one model"):
+        simulate_closed_loop_models([], EMPIRICAL_GAINS, reference, pw0_us=PW0_US,
+                                    pw_upper_us=PW_UPPER_US)
 
 
 @pytest.mark.parametrize("fast", [False, True])
