@@ -2,7 +2,8 @@
 
 Measures, in one process, the median wall time over ``--repeats`` of the session pipeline
 (:func:`nmes.pipeline.prepare_session`: the ensemble of ``members`` models, the IGA on their
-robust cost in SPEC 5's box, the candidates re-simulated on every member's reference path):
+robust cost in the first session's trust region, the candidates re-simulated on every member's
+reference path):
 - ``first_session_s``: on a 60 s identification run of a healthy virtual knee and its two
   closed-loop segments, then the IGA first-session preset for the sine and the step;
   goal <= 3 s, paper about 15 min;
