@@ -21,7 +21,7 @@ from bridge.clock import MonotonicClock
 from bridge.drivers import SimulatedDevice
 from bridge.realtime import clear_process_realtime, set_process_realtime
 from bridge.runner import RunEnd
-from bridge.safety import SafetyConfig
+from bridge.safety import MAX_PW_HOLD_LIMIT_S, SafetyConfig
 from bridge.service import Bridge, BridgeConfig
 from tests.bridge.live_backend import LiveBackend
 from tests.support.processes import nmes
@@ -39,9 +39,12 @@ class BridgeThread:
         self.sim = SimulatedDevice.from_preset("healthy", 3, clock)
         config = BridgeConfig(backend_url=backend.url, token=backend.token,
                               journal_path=self.journal,
-                              # the timing rules at their defaults: a loaded machine's
-                              # jitter must not stop a run (docs/bridge.md)
-                              safety=SafetyConfig(link_lost_s=link_lost_s),
+                              # these tests are about the link and the journal, not the
+                              # hold rule (its own tests keep 100 ms): its largest limit, as
+                              # a host's 100 ms freeze of this VM (100 ms stolen, all CPUs,
+                              # fresh-clone run of 2026-12-23) stopped a run here
+                              safety=SafetyConfig(link_lost_s=link_lost_s,
+                                                  max_pw_hold_s=MAX_PW_HOLD_LIMIT_S),
                               upload_base_delay_s=0.05, upload_max_delay_s=0.5)
         self.bridge = Bridge(config, self.sim.device(), clock=clock)
         self.bridge.start()
@@ -130,7 +133,8 @@ def bridge_process(backend: LiveBackend, name: str, journal: Path) -> subprocess
     """``nmes bridge --simulated healthy`` as process ``name`` of the backend's supervisor."""
     return backend.processes.start(name, nmes(
         "bridge", "--backend", backend.url, "--token", backend.token, "--simulated", "healthy",
-        "--seed", "3", "--journal", str(journal)))
+        "--seed", "3", "--journal", str(journal),
+        "--max-pw-hold-ms", str(round(MAX_PW_HOLD_LIMIT_S * 1000))))  # as BridgeThread
 
 
 def journaled_samples(journal: Path, run_id: int) -> int:

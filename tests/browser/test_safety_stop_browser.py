@@ -14,6 +14,7 @@ from collections.abc import Iterator
 import pytest
 
 from tests.browser.stack import (
+    FLOW_BRIDGE_ARGS,
     Stack,
     api_client,
     confirm_run,
@@ -31,9 +32,12 @@ NEXT = "lower the PW upper bound before repeating"
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
-    """Server + simulated SCI bridge with a narrow safe range (no worker)."""
+    """Server + simulated SCI bridge with a narrow safe range (no worker); the hold rule at
+    the bridge's largest limit, as for the flows (``FLOW_BRIDGE_ARGS``): the rule this test
+    needs is the angle's, and in a fresh-clone run of 2026-12-23 a 100 ms freeze of the VM
+    by its host (the stall's account: 100 ms stolen, all CPUs) stopped the step first."""
     yield from running_stack(tmp_path_factory, "safety-stack", bridge="sci",
-                             bridge_args=("--safe-range-deg", "-30", "20"))
+                             bridge_args=("--safe-range-deg", "-30", "20", *FLOW_BRIDGE_ARGS))
 
 
 def test_a_safety_stop_is_explained_everywhere(stack: Stack) -> None:
