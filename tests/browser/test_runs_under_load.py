@@ -11,9 +11,11 @@ together 10-20 ms late, in step with the steal counters of /proc/stat, and under
 overload once every 100 ms at the same phase). A stop then is the hold rule doing its job (the
 PW really stood that long), not a fault of the bridge: a run that stopped with
 ``deadline_missed`` while the stall's account shows the steal time covering the held PW makes
-the test an expected failure that says so; any other stop fails it (issue 13, Outcome 4;
-the test stays marked as an expected failure until the account of a stall over 100 ms on
-this VM has shown the host at work).
+the test an expected failure that says so; any other stop fails it (issue 13, Outcome 4).
+Such an account came in the fresh-clone run of 2026-12-23 (main at d91b5af, the machine loaded
+beyond the suite by three studies): PW held 103 ms, the tick woke 98 ms late, 100 ms stolen by
+the hypervisor on all CPUs in the 434 ms around it. Until then the test was marked as an
+expected failure as a whole; now only a stop the host explains is one.
 """
 
 from __future__ import annotations
@@ -59,14 +61,6 @@ def cpu_load(processes: Processes) -> list[subprocess.Popen[bytes]]:
             for i in range(BURNERS)]
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "issue 13, Outcome 4 is open: in the fresh-clone CI run of 2026-12-22 and in three runs "
-    "the same day one of the two runs stopped with deadline_missed (a PW held > 100 ms, no "
-    "missed tick counted before it, tick p99 0.2-0.3 ms under SCHED_FIFO; mlockall did not "
-    "help). Eight traced runs on this VM since had no such stop, but every late tick (up to "
-    "21 ms) was the VM's host stopping the virtual CPUs (timers firing late, steal counted), "
-    "nothing in the bridge. The stop's account (timing.stall) now says where the time went; "
-    "the marker stays until a > 100 ms stall's account shows it too"))
 def test_two_60_s_runs_complete_while_the_machine_is_loaded(stack: Stack, cpu_load: Any) -> None:
     _, sid = controlled_session(stack, code="LOAD1", condition="healthy")
     client = api_client(stack, "clin_a")
