@@ -198,9 +198,12 @@ UNCERTAIN_SPREAD_DEG = 3.0
 """Above this mean spread (deg) of the ensemble's simulated responses a candidate is flagged
 ``uncertain``: the models disagree about what these gains do to the knee."""
 
-UNCERTAINTY_K = 1.0
-"""k of the ensemble's robust cost mean + k x std (docs/tuning.md: chosen on the VirtualKnee
-family only)."""
+UNCERTAINTY_K = 0.0
+"""k of the ensemble's robust cost mean + k x std: 0, the members' mean cost (docs/study.md,
+"The members' mean cost": measured on the VirtualKnee family, checked on HillKnee; k = 1
+before). The mean still carries each member's non-tracking penalty, and the trust region and
+the incumbent rule keep the tuner where the patient's runs are; the members' spread is still
+shown and flagged (``uncertain``)."""
 
 PW_VARIATION_WEIGHT_DEG = 10.0
 """Weight of the PW-variation term of the tuning cost (deg per unit of
