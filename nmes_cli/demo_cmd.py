@@ -160,8 +160,13 @@ def _die_with_parent() -> None:
 
 
 def port_free(host: str, port: int) -> bool:
-    """Whether ``port`` can be bound on ``host``."""
+    """Whether ``port`` can be bound on ``host`` as the API server binds it.
+
+    With SO_REUSEADDR, as uvicorn binds: a port that only has connections in TIME_WAIT (the
+    demo's own, just stopped) is free; one with a listener is not.
+    """
     with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host, port))
         except OSError:

@@ -155,6 +155,8 @@ def test_demo_serves_the_seeded_clinic_and_ctrl_c_stops_everything(
     proc, printed = _start(processes, "demo-2", data_dir, port, sigint_ignored=True)
     try:
         assert "seeded before" in printed and "being simulated" not in printed
+        # the same port: the first demo's connections in TIME_WAIT do not make it taken
+        assert "is taken" not in printed, printed
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
             _login(client, printed, "clinician")
             assert client.get("/api/v1/patients").json()["total"] == 4
