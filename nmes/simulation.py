@@ -164,6 +164,22 @@ def simulate_closed_loop(
     -------
     ClosedLoopResult with trajectories at the controller's rate.
     """
+    if not fast:
+        return simulate_closed_loop_models([model], gains, reference, condition, pw0_us=pw0_us,
+                                           pw_upper_us=pw_upper_us, ts_s=ts_s, tau_s=tau_s,
+                                           duration_s=duration_s)[0]
+    g, t, ref = _checked_run(gains, reference, condition, pw0_us, pw_upper_us, ts_s, tau_s,
+                             duration_s)
+    angle, pw = _simulate_fast(model, g, ref, float(pw0_us), float(pw_upper_us), float(ts_s),
+                               float(tau_s), model_ratio(model, ts_s))
+    return ClosedLoopResult(t, ref, angle, pw, g, fast)
+
+
+def _checked_run(
+    gains: npt.ArrayLike, reference: npt.ArrayLike | Reference | str, condition: Condition | str,
+    pw0_us: float, pw_upper_us: float, ts_s: float, tau_s: float, duration_s: float | None,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The checked gains (B, 4), the tick times and the reference (deg) of one simulation."""
     g = _check_gains(gains)
     check_bounds(pw0_us, pw_upper_us, ts_s, tau_s)
     if isinstance(reference, str):
@@ -173,11 +189,7 @@ def simulate_closed_loop(
         if ref.ndim != 1 or ref.size == 0 or not np.all(np.isfinite(ref)):
             raise ValueError("a reference array must be a non-empty 1-D array of finite degrees")
         t = np.arange(ref.size, dtype=np.float64) * ts_s
-    ratio = model_ratio(model, ts_s)
-    run = _simulate_fast if fast else _simulate_reference
-    angle, pw = run(model, g, ref, float(pw0_us), float(pw_upper_us), float(ts_s),
-                    float(tau_s), ratio)
-    return ClosedLoopResult(t, ref, angle, pw, g, fast)
+    return g, t, ref
 
 
 def _check_gains(gains: npt.ArrayLike) -> FloatArray:
@@ -187,14 +199,6 @@ def _check_gains(gains: npt.ArrayLike) -> FloatArray:
     if not (np.all(np.isfinite(g)) and np.all(g > 0)):
         raise ValueError("every RISE gain must be a finite number > 0")
     return g
-
-
-def _simulate_reference(
-    model: NarxMlp, gains: FloatArray, ref_deg: FloatArray, pw0_us: float, pw_upper_us: float,
-    ts_s: float, tau_s: float, ratio: int,
-) -> tuple[FloatArray, FloatArray]:
-    return _simulate_reference_models([model], gains, ref_deg, pw0_us, pw_upper_us, ts_s,
-                                      tau_s, ratio)[0]
 
 
 def _simulate_reference_models(
@@ -243,7 +247,8 @@ def _simulate_reference_models(
 
 
 def simulate_closed_loop_models(
-    models: Sequence[NarxMlp], gains: npt.ArrayLike, reference: Reference | str,
+    models: Sequence[NarxMlp], gains: npt.ArrayLike,
+    reference: npt.ArrayLike | Reference | str,
     condition: Condition | str = Condition.HEALTHY, *, pw0_us: float, pw_upper_us: float,
     ts_s: float = DEFAULT_TS_S, tau_s: float = DEFAULT_TAU_S, duration_s: float | None = None,
 ) -> list[ClosedLoopResult]:
@@ -254,9 +259,8 @@ def simulate_closed_loop_models(
     """
     if not models:
         raise ValueError("simulate_closed_loop_models needs at least one model")
-    g = _check_gains(gains)
-    check_bounds(pw0_us, pw_upper_us, ts_s, tau_s)
-    t, ref = reference_trajectory(reference, condition, ts_s=ts_s, duration_s=duration_s)
+    g, t, ref = _checked_run(gains, reference, condition, pw0_us, pw_upper_us, ts_s, tau_s,
+                             duration_s)
     ratios = [model_ratio(m, ts_s) for m in models]
     out: dict[int, tuple[FloatArray, FloatArray]] = {}
     for ratio in dict.fromkeys(ratios):
