@@ -306,6 +306,30 @@ def angle_reached_deg(recording: Recording, *, window_s: float = REACHED_WINDOW_
     return float(np.mean(recording.angle_deg[last]))
 
 
+PW_UPPER_HEADROOM_FRACTION = 0.15
+PW_UPPER_HEADROOM_US = 20.0
+"""The session's PW upper bound above rho_max (:func:`session_pw_upper_us`): 15 % plus 20 us."""
+
+
+def session_pw_upper_us(rho_max_us: float) -> float:
+    """The session's upper bound of the PW by default: headroom above rho_max, at most 400 us.
+
+    ``rho_max_us * 1.15 + 20`` rounded to 1 us (half up), capped at the stimulator's limit.
+    rho_max only just reaches theta_max on a rested muscle; as the quadriceps tires within a run the
+    controller needs more charge to hold the same angle, and a bound at rho_max pins every gain
+    set at the bound (the clinic then measures fatigue, not the gains). The one rule of the
+    whole platform: the clinic's rho form and its API default, the in-silico study, the demo
+    and the command line all take it, so the clinic runs what the study measured. A clinician
+    may lower it for comfort; the session stores what was set, and the tuning uses that.
+    """
+    if not (math.isfinite(rho_max_us) and rho_max_us > 0):
+        raise ValueError(f"rho_max_us must be a finite number > 0, got {rho_max_us!r}")
+    # rounded half up (not Python's half to even), as the rho page's script rounds it
+    bound = math.floor(rho_max_us * (1.0 + PW_UPPER_HEADROOM_FRACTION) + PW_UPPER_HEADROOM_US
+                       + 0.5)
+    return float(min(bound, STIMULATOR_PW_LIMIT_US))
+
+
 @dataclass(frozen=True)
 class RhoResult:
     """Outcome of the rho tests.

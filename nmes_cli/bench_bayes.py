@@ -140,8 +140,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     """Median time of one session's proposals (both references) for a 10-session patient."""
     from nmes.bayes import model_prior, propose
     from nmes.pipeline import HistoryRun, train_session_model
+    from nmes.protocols import session_pw_upper_us
     from nmes.simulation import warm_up
-    from nmes.study.cohort import clinician_upper_bound_us
     from nmes_cli.bench_tuning import _session_data
 
     repeats = max(1, int(getattr(args, "repeats", 5)))
@@ -153,7 +153,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     setup = {}
     for reference in ("sine", "step"):
         prior = model_prior(narx, reference, "healthy", pw0_us=rho.rho_min_us,
-                            pw_upper_us=clinician_upper_bound_us(rho.rho_max_us))
+                            pw_upper_us=session_pw_upper_us(rho.rho_max_us))
         own = _observations(prior, rng, "", SESSIONS)
         population = [o for j in range(POPULATION_PATIENTS)
                       for o in _observations(prior, rng, f"P{j}", SESSIONS)]

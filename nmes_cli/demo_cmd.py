@@ -391,11 +391,6 @@ def supervise(demo: Demo, poll_s: float = 0.5) -> int:
 
 # --- the offline session ---------------------------------------------------------------------
 
-def clinician_upper_bound_us(rho_max_us: float) -> float:
-    """The upper bound a clinician would choose: some headroom above rho_max, at most 400 us."""
-    return float(min(round(rho_max_us * 1.15 + 20.0), 400.0))
-
-
 def _controlled(knee: Any, gains: tuple[float, ...], reference: str, condition: str,
                 pw0_us: float, pw_upper_us: float, name: str) -> tuple[Any, Any]:
     from nmes.control import RiseController
@@ -415,7 +410,7 @@ def _fmt(value: float | None, unit: str) -> str:
 def run_offline(args: argparse.Namespace) -> int:
     """Simulate the session and write the report."""
     from nmes.plant import VirtualKnee
-    from nmes.protocols import IdentificationRun, execute, run_rho_tests
+    from nmes.protocols import IdentificationRun, execute, run_rho_tests, session_pw_upper_us
     from nmes.report import Section, rho_figure, run_figure, table_html, write_html_report
 
     started = time.perf_counter()
@@ -424,7 +419,7 @@ def run_offline(args: argparse.Namespace) -> int:
     print(f"Virtual {condition} patient, seed {args.seed}")
 
     rho, rho_runs = run_rho_tests(knee, condition)
-    pw_upper_us = clinician_upper_bound_us(rho.rho_max_us)
+    pw_upper_us = session_pw_upper_us(rho.rho_max_us)
     print(f"rho tests: {len(rho_runs)} steps of 4 s -> {rho.advice} "
           f"Upper bound chosen: {pw_upper_us:.0f} us")
 

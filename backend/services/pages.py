@@ -43,7 +43,13 @@ from backend.states import RUN_ACTIVE, RUN_FINISHED, page_vocabulary
 from nmes import paper
 from nmes.control import STIMULATOR_PW_LIMIT_US
 from nmes.paper import IDENTIFICATION_RUN_S, THETA_MIN_DEG
-from nmes.protocols import DEFAULT_REST_S, RHO_SEARCH_MAX_STEPS
+from nmes.protocols import (
+    DEFAULT_REST_S,
+    PW_UPPER_HEADROOM_FRACTION,
+    PW_UPPER_HEADROOM_US,
+    RHO_SEARCH_MAX_STEPS,
+    session_pw_upper_us,
+)
 from nmes.references import RUN_DURATION_S, STEP_DEG, TRANSIENT_S
 
 STEP_PAGES = {  # session state -> the slug of its wizard page
@@ -65,6 +71,10 @@ JOB_LABELS = {
         "Preparing the next session (model retrained on all past data, gains tuned)",
 }
 """What a job does, in the clinician's words, by (kind, target)."""
+PW_UPPER_RULE = {"headroom_fraction": PW_UPPER_HEADROOM_FRACTION,
+                 "headroom_us": PW_UPPER_HEADROOM_US, "limit_us": STIMULATOR_PW_LIMIT_US}
+"""The parameters of :func:`nmes.protocols.session_pw_upper_us`, for the rho page's script
+(which fills the bound in again when the clinician edits rho_max)."""
 
 
 def run_view(run: Run) -> dict[str, Any]:
@@ -261,7 +271,10 @@ def wizard_page(db: Session, *, session: TherapySession) -> dict[str, Any]:
         "steps": steps, "step_pages": STEP_PAGES, "step_titles": STEP_TITLES,
         "theta_min_deg": THETA_MIN_DEG, "theta_max_deg": theta_max,
         "rho_points": points,
-        "rho_suggestion": suggestion,
+        "rho_suggestion": {**suggestion, "pw_upper_us": (
+            session_pw_upper_us(float(suggestion["rho_max_us"]))
+            if suggestion.get("rho_max_us") else None)},
+        "pw_upper_rule": PW_UPPER_RULE,
         "rho_hints": rho_hints(points, suggestion, THETA_MIN_DEG, theta_max),
         "pw_limit_us": STIMULATOR_PW_LIMIT_US, "advice_fraction": advice,
         "rho_advice": bool(session.rho_max_us

@@ -18,6 +18,7 @@ from backend.errors import ConflictError, InvalidError
 from backend.models import Device, Patient, Run, TherapySession, TuningRecord, utcnow
 from backend.states import RUN_ACTIVE, RUN_FINISHED, SESSION_STEPS
 from nmes.control import STIMULATOR_PW_LIMIT_US
+from nmes.protocols import session_pw_upper_us
 
 STATES = SESSION_STEPS
 NEXT_ACTION = {
@@ -163,16 +164,20 @@ def set_rho(
     db: Session, *, session: TherapySession, rho_min_us: float, rho_max_us: float,
     pw_upper_us: float | None = None,
 ) -> tuple[TherapySession, str | None]:
-    """Step 3: rho_min, rho_max and the upper bound (default rho_max); returns an advice.
+    """Step 3: rho_min, rho_max and the upper bound of the PW; returns an advice.
+
+    The bound defaults to :func:`nmes.protocols.session_pw_upper_us` of rho_max (the one rule
+    of the study, the demo and the command line); a bound the clinician sets (lower, for
+    comfort) is stored as given and is what the tuning and the controlled runs use.
 
     The advice is set when rho_max comes near the stimulator limit: raise the current.
     """
     require_state(session, "rho_tests")
     require_no_active_run(db, session, "record the rho values")
-    upper = rho_max_us if pw_upper_us is None else pw_upper_us
     if not 0 < rho_min_us < rho_max_us <= STIMULATOR_PW_LIMIT_US:
         raise InvalidError(f"need 0 < rho_min_us < rho_max_us <= {STIMULATOR_PW_LIMIT_US:g}, got "
                            f"{rho_min_us:g} and {rho_max_us:g}")
+    upper = session_pw_upper_us(rho_max_us) if pw_upper_us is None else pw_upper_us
     if not rho_min_us < upper <= STIMULATOR_PW_LIMIT_US:
         raise InvalidError(f"pw_upper_us must be in (rho_min_us, {STIMULATOR_PW_LIMIT_US:g}], "
                            f"got {upper:g}")

@@ -88,7 +88,7 @@ class FirstSession:
 
 def first_session(condition: str, seed: int) -> FirstSession:
     """Rho tests and the identification run of a virtual knee (as ``nmes.study`` does)."""
-    from nmes.study.cohort import clinician_upper_bound_us
+    from nmes.protocols import session_pw_upper_us
 
     knee = VirtualKnee.from_preset(condition, seed)
     rho, rho_recs = run_rho_tests(knee, condition)
@@ -97,7 +97,7 @@ def first_session(condition: str, seed: int) -> FirstSession:
                     name=f"{condition}{seed}-identification")
     knee.rest(REST_S)
     return FirstSession(knee, condition, rho.rho_min_us,
-                        clinician_upper_bound_us(rho.rho_max_us), ident, rho_recs)
+                        session_pw_upper_us(rho.rho_max_us), ident, rho_recs)
 
 
 def real_run(session: FirstSession, gains: Sequence[float], reference: str) -> Recording:

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nmes import paper
-from nmes.control import STIMULATOR_PW_LIMIT_US, RiseGains
+from nmes.control import RiseGains
 from nmes.references import Condition
 
 EMPIRICAL_GAINS: tuple[RiseGains, ...] = tuple(RiseGains(*g) for g in paper.EMPIRICAL_GAINS)
@@ -96,17 +96,6 @@ def empirical_gains(session_index: int) -> RiseGains:
     if session_index < 0:
         raise ValueError(f"session_index must be >= 0, got {session_index}")
     return RiseGains(*paper.empirical_gains(session_index + 1))
-
-
-def clinician_upper_bound_us(rho_max_us: float) -> float:
-    """The upper bound of the PW a clinician would set: headroom above rho_max, at most 400 us.
-
-    15 % plus 20 us above rho_max (rounded to 1 us), as in ``nmes demo``: enough for the
-    controller to compensate fatigue, below what a clinician would allow for comfort.
-    """
-    if not (np.isfinite(rho_max_us) and rho_max_us > 0):
-        raise ValueError(f"rho_max_us must be a finite number > 0, got {rho_max_us!r}")
-    return float(min(round(rho_max_us * 1.15 + 20.0), STIMULATOR_PW_LIMIT_US))
 
 
 def session_seeds(subject_seed_value: int, session_index: int) -> dict[str, int]:

@@ -3,7 +3,7 @@
 Session k (0-based) of a virtual subject, on the knee's current day:
 
 1. rho tests (4 s steps with 60 s rests), then the clinician's upper bound
-   (:func:`~nmes.study.cohort.clinician_upper_bound_us`) and 3 min of rest;
+   (:func:`~nmes.protocols.session_pw_upper_us`) and 3 min of rest;
 2. the identification run (60 s healthy, 40 s SCI) and 3 min of rest: in the first session it
    is the model's data; in later sessions it is recorded only for the comparison of step 5
    (``compare_current_only``) and never joins the training data. In the first session the two
@@ -69,13 +69,13 @@ from nmes.protocols import (
     closed_loop_segments,
     execute,
     run_rho_tests,
+    session_pw_upper_us,
 )
 from nmes.recordings import Recording
 from nmes.simulation import closed_loop_cost, transient_s_of
 from nmes.study.cohort import (
     REST_BETWEEN_RUNS_S,
     SubjectSpec,
-    clinician_upper_bound_us,
     days_between_sessions,
     empirical_gains,
     session_seeds,
@@ -488,7 +488,7 @@ def simulate_session(
 
     rho, rho_recs = run_rho_tests(knee, condition)
     ctx = _Context(knee, subject, condition, session_index, rho,
-                   clinician_upper_bound_us(rho.rho_max_us), opts)
+                   session_pw_upper_us(rho.rho_max_us), opts)
     for i, rec in enumerate(rho_recs):
         rec.name = _name(subject, session_index, f"{ROLE_RHO_TEST}{i + 1}")
         ctx.record(rec, ROLE_RHO_TEST)

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
 
+from nmes.control import STIMULATOR_PW_LIMIT_US
+from nmes.protocols import PW_UPPER_HEADROOM_FRACTION, PW_UPPER_HEADROOM_US, session_pw_upper_us
 from tests.api.world import World, chunk_body
 
 GAINS = {"alpha1": 1.0, "alpha2": 2.0, "ks": 30.0, "beta": 5.0}
@@ -26,6 +29,12 @@ def run_on_device(world: World, n_samples: int = 400, ts_s: float = 0.02) -> int
                  json={"status": "completed", "n_chunks": 1, "n_samples": n_samples})
     assert r.json()["status"] == "completed", r.text
     return int(rid)
+
+
+def page_data(html: str) -> dict[str, Any]:
+    """The JSON a wizard page hands its script (``<script id="page-data">``)."""
+    start = html.index('id="page-data">') + len('id="page-data">')
+    return json.loads(html[start:html.index("</script>", start)])
 
 
 def post(client: TestClient, url: str, body: dict[str, Any] | None = None,
@@ -87,6 +96,32 @@ def test_full_first_session_then_second_skips_identification(world: World) -> No
     post(clin, f"{b2}/motor-point", {"description": "same spot"})
     s = post(clin, f"{b2}/rho", {"rho_min_us": 130, "rho_max_us": 380})
     assert s["session"]["state"] == "tuning" and "raising the current" in s["advice"]
+    # no bound given: the study's rule (1.15 x 380 + 20 = 457 us, capped at the stimulator)
+    assert s["session"]["pw_upper_us"] == session_pw_upper_us(380) == STIMULATOR_PW_LIMIT_US
+
+
+def test_the_clinics_default_bound_is_the_studys(world: World) -> None:
+    """The rho form's pre-filled bound and the API's default are nmes.protocols'
+    session_pw_upper_us, the rule the in-silico study runs; a clinician's bound is kept."""
+    clin, sid = world.client("clinician"), world.ids["session"]
+    post(clin, f"/api/v1/runs/{world.ids['run']}/stop")
+    page = clin.get(f"/sessions/{sid}/rho")
+    assert page.status_code == 200
+    assert 'id="pw_upper_us"' in page.text and "rho_max + 15 % + 20 µs" in page.text
+    data = page_data(page.text)
+    assert data["pw_upper_rule"] == {"headroom_fraction": PW_UPPER_HEADROOM_FRACTION,
+                                     "headroom_us": PW_UPPER_HEADROOM_US,
+                                     "limit_us": STIMULATOR_PW_LIMIT_US}
+    s = post(clin, f"/api/v1/sessions/{sid}/rho", {"rho_min_us": 120, "rho_max_us": 231})
+    assert s["session"]["pw_upper_us"] == session_pw_upper_us(231) == 286  # 265.65 + 20, half up
+
+
+def test_a_clinicians_bound_is_stored_as_given(world: World) -> None:
+    clin, sid = world.client("clinician"), world.ids["session"]
+    post(clin, f"/api/v1/runs/{world.ids['run']}/stop")
+    s = post(clin, f"/api/v1/sessions/{sid}/rho",
+             {"rho_min_us": 120, "rho_max_us": 231, "pw_upper_us": 240})
+    assert s["session"]["pw_upper_us"] == 240
 
 
 def test_only_one_open_session_per_patient(world: World) -> None:

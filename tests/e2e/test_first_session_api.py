@@ -17,8 +17,8 @@ import httpx
 import pytest
 
 from backend.auth import CSRF_COOKIE
-from nmes.protocols import RhoSearch
-from nmes.study.cohort import clinician_upper_bound_us, empirical_gains
+from nmes.protocols import RhoSearch, session_pw_upper_us
+from nmes.study.cohort import empirical_gains
 from tests.browser.stack import FLOW_BRIDGE_ARGS, PASSWORD, Stack, has_worker_command
 
 pytestmark = pytest.mark.slow
@@ -120,7 +120,7 @@ def test_first_session_of_a_virtual_sci_patient(stack: Stack) -> None:
     call(c, "POST", f"{base}/motor-point", {"description": "vastus medialis", "threshold_ma": 35})
 
     rho_min, rho_max = rho_tests(stack, c, sid)
-    upper = clinician_upper_bound_us(rho_max)
+    upper = session_pw_upper_us(rho_max)
     s = call(c, "POST", f"{base}/rho", {"rho_min_us": rho_min, "rho_max_us": rho_max,
                                         "pw_upper_us": upper})
     assert s["session"]["state"] == "identification"

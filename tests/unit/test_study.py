@@ -13,12 +13,12 @@ import pytest
 from nmes.control import STIMULATOR_PW_LIMIT_US
 from nmes.identification import IdentificationConfig
 from nmes.plant import VirtualKnee
+from nmes.protocols import session_pw_upper_us
 from nmes.study import (
     EMPIRICAL_GAINS,
     SessionOptions,
     SessionOutcome,
     SubjectSpec,
-    clinician_upper_bound_us,
     cohort,
     empirical_gains,
     run_order,
@@ -94,10 +94,10 @@ def test_sessions_are_at_least_48_h_apart_and_seeds_are_reproducible() -> None:
 
 
 def test_clinician_upper_bound_leaves_headroom_and_respects_the_stimulator() -> None:
-    assert 200 < clinician_upper_bound_us(200.0) <= STIMULATOR_PW_LIMIT_US
-    assert clinician_upper_bound_us(390.0) == STIMULATOR_PW_LIMIT_US
+    assert 200 < session_pw_upper_us(200.0) <= STIMULATOR_PW_LIMIT_US
+    assert session_pw_upper_us(390.0) == STIMULATOR_PW_LIMIT_US
     with pytest.raises(ValueError, match="rho_max_us"):
-        clinician_upper_bound_us(float("nan"))
+        session_pw_upper_us(float("nan"))
 
 
 def test_run_order_is_counterbalanced_within_and_across_sessions() -> None:

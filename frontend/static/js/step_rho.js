@@ -36,6 +36,13 @@ function plotRho() {
   }, CONFIG);
 }
 
+// The default upper bound of the session's PW: nmes.protocols.session_pw_upper_us, with the
+// server's parameters (page data), so that the clinic's default is the study's.
+function defaultUpperUs(rhoMaxUs) {
+  const rule = data.pw_upper_rule;
+  return Math.min(Math.round(rhoMaxUs * (1 + rule.headroom_fraction) + rule.headroom_us), rule.limit_us);
+}
+
 function checkWarning() {
   const rmax = Number($("rho_max_us").value);
   $("rho-warning").hidden = !(rmax && rmax >= data.advice_fraction * data.pw_limit_us);
@@ -45,7 +52,7 @@ function applyResult(run) {
   const res = run.rho_result || {};
   for (const s of res.steps || []) points.push({ pw_us: s.pw_us, angle_deg: s.angle_deg, run_id: run.id, complete: run.complete });
   if (res.rho_min_us) $("rho_min_us").value = Math.round(res.rho_min_us);
-  if (res.rho_max_us) { $("rho_max_us").value = Math.round(res.rho_max_us); $("pw_upper_us").value = Math.round(res.rho_max_us); }
+  if (res.rho_max_us) { $("rho_max_us").value = Math.round(res.rho_max_us); $("pw_upper_us").value = defaultUpperUs(res.rho_max_us); }
   checkWarning();
   plotRho();
 }
@@ -65,8 +72,9 @@ $("rho-test-form").addEventListener("submit", async (ev) => {
 $("run-rho").dataset.runControl = "1";
 for (const id of ["rho_min_us", "rho_max_us"]) $(id).addEventListener("input", () => { checkWarning(); plotRho(); });
 $("rho_max_us").addEventListener("change", () => {
-  const upper = $("pw_upper_us");
-  if (!upper.value || Number(upper.value) > Number($("rho_max_us").value)) upper.value = $("rho_max_us").value;
+  // the session's default bound follows rho_max (the server's rule, nmes.protocols.session_pw_upper_us)
+  const rmax = Number($("rho_max_us").value);
+  if (rmax > 0) $("pw_upper_us").value = defaultUpperUs(rmax);
 });
 window.addEventListener("load", () => {
   checkWarning();
