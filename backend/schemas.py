@@ -678,6 +678,10 @@ class TuningOut(Orm):
     chosen_at: dt.datetime | None
     job_id: int | None
     created_at: dt.datetime
+    recommendation: dict[str, Any] | None = Field(
+        None, description="What the tuning page preselects and why: index, kind (chosen, "
+        "model, incumbent, fallback, proposal), reason, empirical_set, gains, tuned_for "
+        "({pw0_us, pw_upper_us}), stale (tuned for another PW0 or bound than the session's)")
 
 
 class ChooseIn(BaseModel):

@@ -26,7 +26,7 @@ from sqlalchemy.orm import Session
 from backend import audit
 from backend.errors import InvalidError
 from backend.models import ModelVersion, TuningRecord
-from backend.services import evidence, jobs, modeling
+from backend.services import evidence, flows, jobs, modeling
 from nmes import pipeline
 from nmes.bayes.platform import SessionProposal, StoredRun, session_proposal
 from nmes.identification import IdentificationConfig
@@ -177,11 +177,16 @@ def _tune_step(runner: JobRunner, spec: JobSpec, reference: str, model_version_i
                             "target": p["target"], "pw0_us": p["pw0_us"],
                             "pw_upper_us": p["pw_upper_us"]})
     runner.phase("storing candidates", reference=reference)
-    tr = runner.store(lambda db: modeling.store_tuning(
-        db, patient_id=spec.patient_id, session_id=spec.session_id, target=p["target"],
-        reference=reference, candidates=candidates, settings=stored_settings,
-        model_version_id=model_version_id, job_id=spec.id, actor=_actor(runner)))
-    return tr.id
+
+    def store(db: Session) -> TuningRecord:
+        tr = modeling.store_tuning(
+            db, patient_id=spec.patient_id, session_id=spec.session_id, target=p["target"],
+            reference=reference, candidates=candidates, settings=stored_settings,
+            model_version_id=model_version_id, job_id=spec.id, actor=_actor(runner))
+        flows.tuning_stored(db, record=tr)  # prepared gains that came after today's rho tests
+        return tr
+
+    return runner.store(store).id
 
 
 def _propose_step(runner: JobRunner, spec: JobSpec, reference: str, ensemble: ModelEnsemble,

@@ -28,7 +28,7 @@ from backend.schemas import (
     TuningIn,
     TuningOut,
 )
-from backend.services import feedback, flows, modeling, runs, sessions
+from backend.services import feedback, flows, modeling, pages, runs, sessions
 
 router = APIRouter(prefix="/api/v1", tags=["sessions"])
 STEP_ERRORS: dict[int | str, dict[str, object]] = {409: {"model": Message},
@@ -148,12 +148,18 @@ def plan_run(body: RunPlanIn, session: TherapySessionDep, principal: UserPrincip
     return run
 
 
+def tuning_out(db: DbSession, tr: TuningRecord) -> TuningOut:
+    """A tuning result as the API shows it, with the page's recommendation."""
+    return TuningOut.model_validate(tr).model_copy(
+        update={"recommendation": pages.tuning_recommendation(db, tr)})
+
+
 @router.get("/sessions/{session_id}/tuning-results", response_model=list[TuningOut])
 def list_tuning(session: TherapySessionDep, principal: UserPrincipal,
-                db: DbSession) -> list[TuningRecord]:
-    """The session's tuning results."""
+                db: DbSession) -> list[TuningOut]:
+    """The session's tuning results, each with what the page recommends and why."""
     audit_access(db, principal, "read", "tuning_list", session.id, session.patient_id)
-    return modeling.list_tuning_results(db, session_id=session.id)
+    return [tuning_out(db, tr) for tr in modeling.list_tuning_results(db, session_id=session.id)]
 
 
 @router.post("/sessions/{session_id}/tuning-results", response_model=TuningOut,
@@ -171,20 +177,20 @@ def create_tuning(body: TuningIn, session: TherapySessionDep, principal: UserPri
 
 
 @router.get("/tuning-results/{tuning_id}", response_model=TuningOut)
-def get_tuning(tuning: TuningDep, principal: UserPrincipal, db: DbSession) -> TuningRecord:
-    """A tuning result with its ranked candidates."""
+def get_tuning(tuning: TuningDep, principal: UserPrincipal, db: DbSession) -> TuningOut:
+    """A tuning result with its ranked candidates and the page's recommendation."""
     audit_access(db, principal, "read", "tuning_result", tuning.id, tuning.patient_id)
-    return tuning
+    return tuning_out(db, tuning)
 
 
 @router.post("/tuning-results/{tuning_id}/choose", response_model=TuningOut,
              responses=STEP_ERRORS)
 def choose(body: ChooseIn, tuning: TuningDep, principal: UserPrincipal,
-           db: DbSession) -> TuningRecord:
+           db: DbSession) -> TuningOut:
     """The clinician picks a candidate's gains for this reference."""
     assert principal.user is not None
     tr = modeling.choose_gains(db, tuning=tuning, user_id=principal.user.id,
                                candidate_index=body.candidate_index)
     audit_access(db, principal, "update", "tuning_result", tr.id, tr.patient_id,
                  chosen=body.candidate_index)
-    return tr
+    return tuning_out(db, tr)

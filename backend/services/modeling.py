@@ -351,6 +351,25 @@ def attach_prepared_tuning(db: Session, *, session: TherapySession) -> list[Tuni
     return list(attached.values())
 
 
+def tuned_for(tr: TuningRecord) -> tuple[float, float] | None:
+    """The (PW0, PW upper bound) in us a tuning result was tuned for, or None if not stored."""
+    pw0, upper = tr.settings.get("pw0_us"), tr.settings.get("pw_upper_us")
+    return (float(pw0), float(upper)) if pw0 is not None and upper is not None else None
+
+
+def stale_references(db: Session, *, session: TherapySession) -> list[TuningRecord]:
+    """The newest tuning result of each reference of ``session`` that was tuned for another
+    PW0 (rho_min) or PW bound than the session's (a later session's gains are prepared after
+    the previous session closed, before today's rho tests)."""
+    if session.rho_min_us is None or session.pw_upper_us is None:
+        return []
+    today = (float(session.rho_min_us), float(session.pw_upper_us))
+    newest: dict[str, TuningRecord] = {}
+    for tr in list_tuning_results(db, session_id=session.id):
+        newest[tr.reference] = tr
+    return [tr for tr in newest.values() if tuned_for(tr) not in (None, today)]
+
+
 def _rounded(values: np.ndarray, digits: int = 3) -> list[float | None]:
     return [round(float(v), digits) if math.isfinite(v) else None for v in values.tolist()]
 

@@ -36,8 +36,8 @@ from backend.services.tuning_view import (
     candidate_views,
     incumbent_view,
     model_warnings,
-    preselected_index,
     proposal_view,
+    recommendation,
 )
 from backend.states import RUN_ACTIVE, RUN_FINISHED, page_vocabulary
 from nmes import paper
@@ -175,15 +175,21 @@ def rho_points(db: Session, run_list: Sequence[Run]) -> list[dict[str, Any]]:
 def suggest_rho(points: Sequence[dict[str, Any]], run_list: Sequence[Run],
                 theta_min_deg: float, theta_max_deg: float) -> dict[str, float | None]:
     """rho_min / rho_max: the automatic search's result, else interpolated from the points
-    of complete steps."""
+    of complete steps; with the session's default PW bound for that rho_max
+    (:func:`nmes.protocols.session_pw_upper_us`, None without rho_max)."""
+    found: dict[str, float | None] = {}
     for run in reversed(run_list):
         res = run.rho_result or {}
         if run.mode == "auto" and run.status in RUN_FINISHED and res.get("rho_min_us"):
-            return {"rho_min_us": res.get("rho_min_us"), "rho_max_us": res.get("rho_max_us")}
-    ordered = sorted((p["pw_us"], p["angle_deg"]) for p in points
-                     if p["complete"] and p["angle_deg"] is not None)
-    return {"rho_min_us": _crossing(ordered, theta_min_deg),
-            "rho_max_us": _crossing(ordered, theta_max_deg)}
+            found = {"rho_min_us": res.get("rho_min_us"), "rho_max_us": res.get("rho_max_us")}
+            break
+    if not found:
+        ordered = sorted((p["pw_us"], p["angle_deg"]) for p in points
+                         if p["complete"] and p["angle_deg"] is not None)
+        found = {"rho_min_us": _crossing(ordered, theta_min_deg),
+                 "rho_max_us": _crossing(ordered, theta_max_deg)}
+    rho_max = found["rho_max_us"]
+    return {**found, "pw_upper_us": session_pw_upper_us(rho_max) if rho_max else None}
 
 
 def rho_hints(points: Sequence[dict[str, Any]], suggestion: dict[str, float | None],
@@ -233,17 +239,36 @@ def _session_jobs(db: Session, session: TherapySession) -> list[dict[str, Any]]:
              "progress": j.progress, "error": j.error} for j in jobs]
 
 
+def session_today(session: TherapySession) -> tuple[float, float] | None:
+    """The session's (PW0 = rho_min, PW upper bound) in us, once the rho tests set them."""
+    if session.rho_min_us is None or session.pw_upper_us is None:
+        return None
+    return float(session.rho_min_us), float(session.pw_upper_us)
+
+
+def tuning_recommendation(db: Session, tr: TuningRecord) -> dict[str, Any] | None:
+    """:func:`~backend.services.tuning_view.recommendation` of a stored tuning result for its
+    session (None for gains prepared for a session not opened yet)."""
+    session = db.get(TherapySession, tr.session_id) if tr.session_id is not None else None
+    if session is None:
+        return None
+    return recommendation(tr, session_number=session.number, today=session_today(session))
+
+
 def _tuning_view(db: Session, session: TherapySession) -> list[dict[str, Any]]:
     latest: dict[str, TuningRecord] = {}  # one per reference: the newest tuning
     for tr in modeling.list_tuning_results(db, session_id=session.id):
         latest[tr.reference] = tr
-    return [{"id": tr.id, "reference": tr.reference, "candidates": tr.candidates,
-             "shown": candidate_views(tr), "proposal": proposal_view(tr),
-             "incumbent": incumbent_view(tr),
-             "preselected": preselected_index(tr), "chosen_index": tr.chosen_index,
-             "settings": tr.settings,
-             "model_version_id": tr.model_version_id, "created_at": tr.created_at}
-            for _, tr in sorted(latest.items())]
+    out = []
+    for _, tr in sorted(latest.items()):
+        rec = recommendation(tr, session_number=session.number, today=session_today(session))
+        out.append({"id": tr.id, "reference": tr.reference, "candidates": tr.candidates,
+                    "shown": candidate_views(tr), "proposal": proposal_view(tr, rec["index"]),
+                    "incumbent": incumbent_view(tr), "recommendation": rec,
+                    "preselected": rec["index"], "chosen_index": tr.chosen_index,
+                    "settings": tr.settings,
+                    "model_version_id": tr.model_version_id, "created_at": tr.created_at})
+    return out
 
 
 def wizard_page(db: Session, *, session: TherapySession) -> dict[str, Any]:
@@ -271,9 +296,7 @@ def wizard_page(db: Session, *, session: TherapySession) -> dict[str, Any]:
         "steps": steps, "step_pages": STEP_PAGES, "step_titles": STEP_TITLES,
         "theta_min_deg": THETA_MIN_DEG, "theta_max_deg": theta_max,
         "rho_points": points,
-        "rho_suggestion": {**suggestion, "pw_upper_us": (
-            session_pw_upper_us(float(suggestion["rho_max_us"]))
-            if suggestion.get("rho_max_us") else None)},
+        "rho_suggestion": suggestion,
         "pw_upper_rule": PW_UPPER_RULE,
         "rho_hints": rho_hints(points, suggestion, THETA_MIN_DEG, theta_max),
         "pw_limit_us": STIMULATOR_PW_LIMIT_US, "advice_fraction": advice,

@@ -17,7 +17,7 @@
 - The Bayesian optimiser's proposal (a candidate of ``source`` "bayes", after the IGA's) is not
   one of the ranked candidates: :func:`proposal_view` shows it beside the model's best, each
   with its expected RMSE, 90 % interval and how many of the patient's runs it rests on, and
-  says which one is preselected (:func:`preselected_index`, docs/bayes.md).
+  says which one is preselected (:func:`recommendation`, docs/bayes.md).
 """
 
 from __future__ import annotations
@@ -29,14 +29,17 @@ import numpy as np
 
 from backend.models import ModelVersion, TuningRecord
 from backend.services.modeling import PROPOSAL_SOURCE
+from nmes import paper
+from nmes.bayes import SafetySettings
 from nmes.metrics import TRACKING_BAND_DEG, tec_s
-from nmes.paper import GAIN_NAMES
+from nmes.paper import EMPIRICAL_GAINS, GAIN_NAMES
 from nmes.references import TRANSIENT_S
 from nmes.simulation import NON_TRACKING_COST
 from nmes.tuning import is_separate
 
 IN_BAND_FRACTION = 0.8
 MAX_SHOWN = 5
+SAFETY = SafetySettings()
 
 
 def model_tracking(candidate: dict[str, Any], settings: dict[str, Any],
@@ -122,30 +125,119 @@ def incumbent_view(tr: TuningRecord) -> dict[str, Any] | None:
     return dict(note) if isinstance(note, dict) and note.get("gains") else None
 
 
-def preselected_index(tr: TuningRecord) -> int:
-    """The candidate the page checks: the chosen one, else the optimiser's default (the
-    proposal when it rests on this patient's safe runs), else the IGA's best."""
+INCUMBENT_METRIC = ("the lowest RMSE among this patient's {reference} runs that stayed within "
+                    "5 deg of the reference at least {in_band:.0f} % of the time and were at "
+                    "the PW bound at most {saturation:.0f} % of it")
+"""How "the best run so far" is chosen, in words (:func:`nmes.trust.best_safe_run` with
+:class:`nmes.bayes.SafetySettings`' defaults)."""
+
+
+def empirical_set_of(gains: dict[str, Any]) -> int | None:
+    """The number (1-5) of the paper's empirical gain set equal to ``gains``, or None."""
+    if not all(k in gains for k in GAIN_NAMES):
+        return None
+    genes = tuple(_as_genes(gains))
+    return next((i + 1 for i, g in enumerate(EMPIRICAL_GAINS)
+                 if all(abs(a - b) <= 1e-9 for a, b in zip(g, genes, strict=True))), None)
+
+
+def recommendation(tr: TuningRecord, *, session_number: int,
+                   today: tuple[float, float] | None = None) -> dict[str, Any]:
+    """The candidate the page preselects for this reference, and why, in a clinician's words.
+
+    The order of authority: the clinician's own choice; the science core's recommendation
+    (``settings["recommendation"]``, :mod:`nmes.pipeline`), or the Bayesian layer's default;
+    else the ranking's first (the incumbent when the tuner kept it). A pick that is one of the
+    paper's empirical sets says so; one equal to today's empirical set (the session's
+    comparison would then compare a set with itself) gives way to the best distinct candidate.
+
+    Returns ``index``, ``kind`` (chosen | model | incumbent | fallback | proposal),
+    ``reason``, ``empirical_set`` (1-5 or None), ``gains``, ``tuned_for`` ({pw0_us,
+    pw_upper_us} or None) and ``stale`` (tuned for another PW0 or bound than ``today``).
+    """
+    settings = tr.settings or {}
+    n = len(tr.candidates)
+    inc = incumbent_view(tr)
+    rec = settings.get("recommendation") if isinstance(settings.get("recommendation"),
+                                                       dict) else None
+    bayes_default = (settings.get("bayes") or {}).get("default_index")
     if tr.chosen_index is not None:
-        return tr.chosen_index
-    default = (tr.settings.get("bayes") or {}).get("default_index")
-    if isinstance(default, int) and 0 <= default < len(tr.candidates):
-        return default
-    return 0
+        index, kind, reason = tr.chosen_index, "chosen", "chosen by the clinician"
+    elif rec and isinstance(rec.get("index"), int) and 0 <= rec["index"] < n:
+        index, kind, reason = rec["index"], str(rec.get("kind") or "model"), str(
+            rec.get("reason") or "")
+    elif isinstance(bayes_default, int) and 0 <= bayes_default < n:
+        index, kind = bayes_default, "proposal"
+        reason = str((settings.get("bayes") or {}).get("default_reason") or "")
+    else:
+        index = 0
+        kept = bool(inc and inc.get("kept"))
+        kind = "incumbent" if kept else "model"
+        reason = _first_reason(tr, inc, kept)
+    today_set = empirical_set_of(paper.gains_dict(paper.empirical_gains(session_number)))
+    if kind != "chosen" and _set_of(tr, index) == today_set:
+        other = _best_distinct(tr, today_set)
+        if other is not None:
+            index, kind = other, "model"
+            reason = (f"the best candidate other than empirical set {today_set}: that set is "
+                      "today's empirical run, and the session compares tuned gains with it")
+    gains = (tr.candidates[index].get("gains") if 0 <= index < n else None) or {}
+    es = empirical_set_of(gains)
+    if es is not None and kind != "chosen":
+        reason += f" (these are the paper's empirical set {es})"
+    pw0, upper = settings.get("pw0_us"), settings.get("pw_upper_us")
+    tuned_for = ({"pw0_us": float(pw0), "pw_upper_us": float(upper)}
+                 if pw0 is not None and upper is not None else None)
+    stale = bool(today and tuned_for and (tuned_for["pw0_us"], tuned_for["pw_upper_us"])
+                 != (float(today[0]), float(today[1])))
+    return {"index": index, "kind": kind, "reason": reason.strip(), "empirical_set": es,
+            "gains": gains, "tuned_for": tuned_for, "stale": stale}
 
 
-def proposal_view(tr: TuningRecord) -> dict[str, Any] | None:
+def _first_reason(tr: TuningRecord, inc: dict[str, Any] | None, kept: bool) -> str:
+    metric = INCUMBENT_METRIC.format(reference=tr.reference, in_band=100 * SAFETY.in_band_min,
+                                     saturation=100 * SAFETY.saturation_max)
+    if inc and kept:
+        return (f"best run so far ({float(inc['recorded_rmse_deg']):.2f} deg recorded; "
+                f"{metric}): the models do not predict a clear gain over it")
+    first = tr.candidates[0] if tr.candidates else {}
+    track = model_tracking(first, tr.settings or {}, tr.reference)
+    if track["tracks"] is False:
+        return ("the model's best guess: on the patient's model no candidate keeps the knee "
+                "within 5 deg of the reference")
+    rmse = track["model_rmse_deg"]
+    return ("tuned gains: the models' best" + (f", predicted {rmse:.1f} deg after the transient"
+                                             if rmse is not None else ""))
+
+
+def _set_of(tr: TuningRecord, index: int) -> int | None:
+    if not 0 <= index < len(tr.candidates):
+        return None
+    return empirical_set_of(tr.candidates[index].get("gains") or {})
+
+
+def _best_distinct(tr: TuningRecord, empirical_set: int | None) -> int | None:
+    for i, c in enumerate(tr.candidates):
+        if c.get("source") == PROPOSAL_SOURCE:
+            continue
+        if empirical_set_of(c.get("gains") or {}) != empirical_set:
+            return i
+    return None
+
+
+def proposal_view(tr: TuningRecord, picked: int) -> dict[str, Any] | None:
     """The optimiser's proposal and the model's best, as the GPs judge them, or None.
 
     Returns ``status`` ("proposed" | "no_safe_run"), ``rows`` (the proposal, when there is
     one, then the model's best: ``label``, ``index``, ``gains``, ``expected_rmse_deg``,
     ``rmse_interval_deg``, ``model_rmse_deg``, ``p_nc``, ``p_saturation``, ``runs_near``,
-    ``safe``, ``preselected``), the runs it rests on (``own_runs``, ``own_ignored``,
+    ``safe``, ``preselected``: the row of ``picked``, the page's preselection), the runs it
+    rests on (``own_runs``, ``own_ignored``,
     ``population_runs``, ``population_patients``) and ``default_reason``.
     """
     b = tr.settings.get("bayes")
     if not b:
         return None
-    picked = preselected_index(tr)
     rows: list[dict[str, Any]] = []
     prop, best = b.get("proposal"), b.get("model_best")
     i_prop = b.get("proposal_index")

@@ -96,9 +96,7 @@ def _session_start(db: Session, clinic: Clinic, patient: Patient, knee: VirtualK
                    resting_angle_deg=0.0, device_id=clinic.device_id)
     sessions.record_motor_point(db, session=s, motor_point={"description": "vastus medialis"})
     rho, _ = run_rho_tests(knee, "healthy")
-    upper = min(400.0, round(rho.rho_max_us * 1.15 + 20.0))
-    sessions.set_rho(db, session=s, rho_min_us=rho.rho_min_us, rho_max_us=rho.rho_max_us,
-                     pw_upper_us=upper)
+    sessions.set_rho(db, session=s, rho_min_us=rho.rho_min_us, rho_max_us=rho.rho_max_us)
     flows.rho_recorded(db, session=s)
     return s
 

@@ -89,9 +89,31 @@ def test_next_session_is_prepared_from_exactly_the_right_recordings(stack: Stack
         flows.rho_recorded(db, session=nxt)
         attached = modeling.list_tuning_results(db, session_id=nxt.id)
         assert sorted(t.id for t in attached) == sorted(t.id for t in tunings)
+        # ... tuned for the closed session's rho: today's differ, so they are tuned again
+        today = (nxt.rho_min_us, nxt.pw_upper_us)
+        assert all((t.settings["pw0_us"], t.settings["pw_upper_us"]) != today for t in tunings)
+        assert {t.reference for t in modeling.stale_references(db, session=nxt)} == \
+            {"sine", "step"}
+        retune = db.scalars(select(Job).where(Job.session_id == nxt.id,
+                                              Job.kind == "tune_gains")).one()
+        assert retune.params["target"] == "current"
+        assert (retune.params["pw0_us"], retune.params["pw_upper_us"]) == today
+        assert retune.params["model_version_id"] == models[0].id
+        assert retune.params["preset"] == "later-session"
+        nxt_id, retune_id = nxt.id, retune.id
+        db.commit()
         # the cancelled jobs never produced anything
         assert count(stack.factory, select(TuningRecord.id).where(
             TuningRecord.job_id.in_(others))) == 0
+    again = stack.wait(retune_id)
+    assert again.state == "succeeded", (again.error, stack.logs())
+    with stack.factory() as db:
+        nxt = db.get(TherapySession, nxt_id)
+        assert nxt is not None and modeling.stale_references(db, session=nxt) == []
+        fresh = db.scalars(select(TuningRecord).where(TuningRecord.job_id == retune_id)).all()
+        assert sorted(t.reference for t in fresh) == ["sine", "step"]
+        assert all(t.session_id == nxt_id and (t.settings["pw0_us"], t.settings["pw_upper_us"])
+                   == (nxt.rho_min_us, nxt.pw_upper_us) for t in fresh)
     assert ("running", "training") in seen and seen[-1] == ("succeeded", "done")
     assert done.progress["history"]["training"] and done.progress["history"]["step"]
 
