@@ -30,6 +30,7 @@ from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 from backend.states import RUN_ACTIVE
+from nmes import paper
 
 NAMING_CONVENTION = {
     "ix": "ix_%(column_0_label)s",
@@ -91,6 +92,11 @@ class Clinic(Base):
     __tablename__ = "clinics"
     id: Mapped[int] = mapped_column(primary_key=True)
     name: Mapped[str] = mapped_column(String(200), unique=True)
+    rest_between_runs_s: Mapped[float] = mapped_column(
+        Float, default=paper.REST_BETWEEN_RUNS_S,
+        server_default=str(int(paper.REST_BETWEEN_RUNS_S)))
+    """The rest the server enforces between a stimulating run's end and the next
+    identification or controlled run of a session (SPEC 2, step 7; the paper's 3 min)."""
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 

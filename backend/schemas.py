@@ -85,10 +85,21 @@ class LoginIn(BaseModel):
     password: Annotated[str, Field(min_length=1, max_length=200), AfterValidator(_no_nul)]
 
 
+RestS = Annotated[float, NUMBER, Field(ge=0, le=3600, allow_inf_nan=False)]
+"""The clinic's rest between runs (s): 0 (none) to one hour."""
+
+
 class ClinicIn(BaseModel):
-    """A new clinic."""
+    """A new clinic (its rest between runs defaults to ``NMES_REST_BETWEEN_RUNS_S``)."""
 
     name: Name
+    rest_between_runs_s: RestS | None = None
+
+
+class ClinicPatch(BaseModel):
+    """A clinic's settings."""
+
+    rest_between_runs_s: RestS
 
 
 class ClinicOut(Orm):
@@ -96,6 +107,7 @@ class ClinicOut(Orm):
 
     id: int
     name: str
+    rest_between_runs_s: float
     created_at: dt.datetime
 
 
@@ -295,10 +307,24 @@ class SessionOut(Orm):
     closed_at: dt.datetime | None
 
 
+class SessionGuide(BaseModel):
+    """What the wizard's pages show beside the session's own fields, for any client."""
+
+    empirical_set: dict[str, Any] = Field(
+        description="The session's empirical gain set: number (1-5, the paper's rule) and gains")
+    rho_suggestion: dict[str, float | None] = Field(
+        description="rho_min_us / rho_max_us from the session's rho tests (the automatic "
+        "search's result, else interpolated) and the default pw_upper_us for that rho_max")
+    rest: dict[str, Any] = Field(
+        description="The clinic's rest between runs: rest_s, rest_left_s (0 when rested) and "
+        "last_run_id (the run that stimulated last)")
+
+
 class SessionDetail(SessionOut):
-    """A session with the setup defaults."""
+    """A session with the setup defaults and what its pages show."""
 
     defaults: SetupDefaults
+    guide: SessionGuide
 
 
 class SetupIn(BaseModel):
@@ -371,6 +397,11 @@ class RunPlanIn(BaseModel):
     gains: Gains | None = None
     tuning_result_id: IdField | None = None
     tau_s: Annotated[float, NUMBER, Field(ge=0, le=1, allow_inf_nan=False)] | None = None
+    rest_override_reason: Annotated[str, Field(min_length=1, max_length=500),
+                                    AfterValidator(_no_nul)] | None = Field(
+        None, description="Why this identification or controlled run starts before the "
+        "clinic's rest since the last run has passed (audited); without it such a run is "
+        "refused with 409 and rest_left_s")
 
 
 class RunOut(Orm):

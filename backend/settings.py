@@ -12,6 +12,8 @@ from typing import Annotated, Any, Literal
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from nmes.paper import REST_BETWEEN_RUNS_S
+
 DEFAULT_SECRET_KEY = "dev-insecure-secret-key-change-me"
 FILESYSTEM_BROKER = "filesystem://"
 MIN_SECRET_KEY_BYTES = 32
@@ -61,6 +63,7 @@ class Settings(BaseSettings):
     ``AUDIT_KEY``, ``NMES_ENV``, ``NMES_DATA_DIR``, ``NMES_TRUSTED_PROXIES``,
     ``NMES_AUDIT_ANCHOR``, ``NMES_AUDIT_CHECKPOINT_S``, ``NMES_API_DOCS``,
     ``NMES_DEVICE_LEASE_S``, ``NMES_STOP_GRACE_S``, ``NMES_RUN_SWEEP_S``, ``NMES_METRICS_TOKEN``,
+    ``NMES_REST_BETWEEN_RUNS_S``,
     ``NMES_MAX_REQUESTS``, ``NMES_REQUEST_QUEUE_S``, ``NMES_DB_POOL_SIZE``,
     ``NMES_DB_MAX_OVERFLOW``, ``NMES_DB_POOL_TIMEOUT_S``, ``NMES_QUEUE``,
     ``NMES_TRAINING_CONFIG``. The broker, the queue and the training configuration are what
@@ -95,6 +98,9 @@ class Settings(BaseSettings):
     stop_grace_s: float = Field(default=5.0, gt=0, alias="NMES_STOP_GRACE_S")
     """A stop the bridge has not answered with its finish report within this ends the run."""
     run_sweep_s: float = Field(default=1.0, ge=0, alias="NMES_RUN_SWEEP_S")
+    rest_between_runs_s: float = Field(default=REST_BETWEEN_RUNS_S, ge=0, le=3600,
+                                       alias="NMES_REST_BETWEEN_RUNS_S")
+    """The rest between runs a new clinic starts with (an admin sets each clinic's own)."""
     """Period of the run sweeper of each API process (0: none)."""
     max_requests: int = Field(default=10, ge=1, le=500, alias="NMES_MAX_REQUESTS")
     """Requests one API process handles at once (long polls only until they start to wait);

@@ -14,6 +14,10 @@ import pytest
 from tests.support import PG_ENV, REPO_ROOT
 from tests.support.processes import Processes
 
+# The protocol's 3 min rest between runs is the rule's own tests' business (they set their
+# clinic's rest); every other test plans runs back to back (servers it starts inherit this).
+os.environ.setdefault("NMES_REST_BETWEEN_RUNS_S", "0")
+
 SHARED_DIR = REPO_ROOT.parent / "shared"
 # NMES_RECORDINGS_DIR: for a checkout that is not next to shared/ (a git worktree elsewhere)
 RECORDINGS_DIR = Path(os.environ.get("NMES_RECORDINGS_DIR")

@@ -26,6 +26,7 @@ from backend.schemas import (
     AuditVerifyOut,
     ClinicIn,
     ClinicOut,
+    ClinicPatch,
     DeviceIn,
     DeviceOut,
     DeviceWithToken,
@@ -48,8 +49,23 @@ def list_clinics(principal: AdminPrincipal, db: DbSession) -> list[Clinic]:
 @router.post("/clinics", response_model=ClinicOut, status_code=201)
 def create_clinic(body: ClinicIn, principal: PlatformPrincipal, db: DbSession) -> Clinic:
     """Add a clinic (platform admins)."""
-    clinic = accounts.create_clinic(db, name=body.name)
-    audit_event(db, principal, "create", "clinic", clinic.id, name=clinic.name)
+    clinic = accounts.create_clinic(db, name=body.name,
+                                    rest_between_runs_s=body.rest_between_runs_s)
+    audit_event(db, principal, "create", "clinic", clinic.id, name=clinic.name,
+                rest_between_runs_s=clinic.rest_between_runs_s)
+    return clinic
+
+
+@router.patch("/clinics/{clinic_id}", response_model=ClinicOut)
+def update_clinic(clinic_id: PathId, body: ClinicPatch, principal: AdminPrincipal,
+                  request: Request, db: DbSession) -> Clinic:
+    """Change a clinic's settings (its admins and platform admins; audited)."""
+    authorize_audited(db, request, principal, Perm.ADMIN, clinic_id=clinic_id,
+                      what=f"clinic {clinic_id}")
+    old = accounts.get_clinic(db, clinic_id=clinic_id).rest_between_runs_s
+    clinic = accounts.update_clinic(db, clinic_id=clinic_id, **body.model_dump())
+    audit_event(db, principal, "update", "clinic", clinic.id, name=clinic.name,
+                rest_between_runs_s={"old": old, "new": clinic.rest_between_runs_s})
     return clinic
 
 

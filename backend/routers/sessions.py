@@ -21,6 +21,7 @@ from backend.schemas import (
     RunOut,
     RunPlanIn,
     SessionDetail,
+    SessionGuide,
     SessionOut,
     SetupDefaults,
     SetupIn,
@@ -38,10 +39,12 @@ STEP_ERRORS: dict[int | str, dict[str, object]] = {409: {"model": Message},
 @router.get("/sessions/{session_id}", response_model=SessionDetail)
 def get_session(session: TherapySessionDep, principal: UserPrincipal,
                 db: DbSession) -> SessionDetail:
-    """A session, the step it is at and the setup defaults."""
+    """A session, the step it is at, the setup defaults and what the wizard's pages show (the
+    empirical set, the rho suggestion, the rest left)."""
     audit_access(db, principal, "read", "session", session.id, session.patient_id)
     defaults = SetupDefaults(**sessions.setup_defaults(db, session=session))
-    return SessionDetail(**session_out(session).model_dump(), defaults=defaults)
+    return SessionDetail(**session_out(session).model_dump(), defaults=defaults,
+                         guide=SessionGuide(**pages.session_guide(db, session=session)))
 
 
 def _step(db: DbSession, principal: UserPrincipal, session_id: int, patient_id: int,
@@ -143,7 +146,7 @@ def plan_run(body: RunPlanIn, session: TherapySessionDep, principal: UserPrincip
     if body.gains is not None:
         params["gains"] = body.gains.model_dump()
     run = runs.plan_run(db, session=session, kind=body.kind, created_by_id=principal.user.id,
-                        params=params)
+                        params=params, actor=principal.actor())
     audit_access(db, principal, "create", "run", run.id, run.patient_id, kind=run.kind)
     return run
 

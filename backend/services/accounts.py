@@ -21,6 +21,7 @@ from backend.errors import (
 )
 from backend.models import Clinic, Device, User, WebSession, utcnow
 from backend.services import throttle
+from backend.settings import Settings
 
 ROLES = ("platform_admin", "admin", "clinician")
 """``platform_admin`` (every clinic), ``admin`` (one clinic's users and devices), ``clinician``."""
@@ -38,11 +39,15 @@ def _dummy_hash() -> str:
     return password_hasher().hash(secrets.token_urlsafe(16))
 
 
-def create_clinic(db: Session, *, name: str) -> Clinic:
-    """Add a clinic; 409 if the name is taken."""
+def create_clinic(db: Session, *, name: str, rest_between_runs_s: float | None = None) -> Clinic:
+    """Add a clinic; 409 if the name is taken.
+
+    ``rest_between_runs_s`` defaults to ``NMES_REST_BETWEEN_RUNS_S`` (the protocol's 3 min).
+    """
     if db.scalar(select(Clinic).where(Clinic.name == name)):
         raise ConflictError(f"a clinic named {name!r} exists")
-    clinic = Clinic(name=name)
+    rest = Settings().rest_between_runs_s if rest_between_runs_s is None else rest_between_runs_s
+    clinic = Clinic(name=name, rest_between_runs_s=float(rest))
     db.add(clinic)
     db.flush()
     return clinic
@@ -88,6 +93,14 @@ def create_user(
     db.add(user)
     db.flush()
     return user
+
+
+def update_clinic(db: Session, *, clinic_id: int, rest_between_runs_s: float) -> Clinic:
+    """Change a clinic's settings (404 if there is no such clinic)."""
+    clinic = get_clinic(db, clinic_id=clinic_id)
+    clinic.rest_between_runs_s = float(rest_between_runs_s)
+    db.flush()
+    return clinic
 
 
 def get_user(db: Session, *, user_id: int) -> User:

@@ -30,7 +30,7 @@ RESOURCE_PATTERN = r"^[a-z_]{0,40}$"
 ACTOR_MAX_CHARS = 200
 ACTIONS = ("read", "create", "update", "delete", "void", "import", "export", "denied", "login",
            "login_failed", "login_throttled", "logout", "role_change", "password_reset",
-           "activate", "deactivate", "revoke", "rotate_token")
+           "activate", "deactivate", "revoke", "rotate_token", "override_rest")
 """The actions the backend audits (offered as suggestions by the audit page's filter;
 tests/api/test_audit_paging.py checks that the backend writes no other)."""
 

@@ -271,6 +271,28 @@ def _tuning_view(db: Session, session: TherapySession) -> list[dict[str, Any]]:
     return out
 
 
+def empirical_set(session: TherapySession) -> dict[str, Any]:
+    """The session's empirical gain set (:func:`nmes.paper.empirical_gains`): number, gains."""
+    number = (session.number - 1) % len(paper.EMPIRICAL_GAINS) + 1
+    return {"number": number, "gains": paper.gains_dict(paper.empirical_gains(session.number))}
+
+
+def rest_view(db: Session, *, session: TherapySession) -> dict[str, Any]:
+    """The clinic's rest between runs and what is left of it (:func:`runs.rest_left_s`)."""
+    left_s, last = runs_service.rest_left_s(db, session=session)
+    return {"rest_s": runs_service.clinic_rest_s(db, session), "rest_left_s": round(left_s, 1),
+            "last_run_id": last.id if last is not None else None}
+
+
+def session_guide(db: Session, *, session: TherapySession) -> dict[str, Any]:
+    """What the wizard shows beside the session (the API's ``SessionDetail.guide``)."""
+    run_list = runs_service.list_runs(db, session_id=session.id)
+    suggestion = suggest_rho(rho_points(db, run_list), run_list, THETA_MIN_DEG,
+                             STEP_DEG[session.patient.condition])
+    return {"empirical_set": empirical_set(session), "rho_suggestion": suggestion,
+            "rest": rest_view(db, session=session)}
+
+
 def wizard_page(db: Session, *, session: TherapySession) -> dict[str, Any]:
     """Everything a wizard page shows, whatever its step."""
     patient = session.patient
@@ -305,6 +327,7 @@ def wizard_page(db: Session, *, session: TherapySession) -> dict[str, Any]:
         "identification_s": IDENTIFICATION_RUN_S[patient.condition],
         "controlled_s": RUN_DURATION_S[patient.condition],
         "empirical_gains": paper.gains_dict(paper.empirical_gains(session.number)),
+        "empirical_set": empirical_set(session), "rest": rest_view(db, session=session),
         "tuning": _tuning_view(db, session), "jobs": _session_jobs(db, session),
         "rho_rest_s": RHO_REST_S, "rho_search_steps": RHO_SEARCH_MAX_STEPS,
         "rho_search_s": runs_service.RHO_AUTO_MAX_S, "transient_s": TRANSIENT_S,

@@ -8,6 +8,7 @@ reported finish and all its chunks are stored; its metrics are computed then.
 
 from __future__ import annotations
 
+import datetime as dt
 import random
 from collections.abc import Mapping, Sequence
 from typing import Any, cast
@@ -26,15 +27,22 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 from sqlalchemy.orm.attributes import set_committed_value
 
+from backend import audit
 from backend.db import lock_for_write
 from backend.errors import ConflictError, InvalidError, NotFoundError
-from backend.models import Run, RunChunk, TherapySession, TuningRecord, utcnow
+from backend.models import Clinic, Run, RunChunk, TherapySession, TuningRecord, utcnow
 from backend.services import recording_store as store
 from backend.services.sessions import require_state
 from backend.states import RUN_ACTIVE, RUN_FINISHED, RUN_ON_DEVICE, RUN_TERMINAL
 from nmes.control import DEFAULT_TAU_S, STIMULATOR_PW_LIMIT_US, RiseGains
 from nmes.metrics import pearson_corr, run_metrics
-from nmes.paper import CONTROL_TS_S, IDENTIFICATION_RUN_S, OPEN_LOOP_TS_S, THETA_MIN_DEG
+from nmes.paper import (
+    CONTROL_TS_S,
+    IDENTIFICATION_RUN_S,
+    OPEN_LOOP_TS_S,
+    REST_BETWEEN_RUNS_S,
+    THETA_MIN_DEG,
+)
 from nmes.protocols import rho_search_plan_s
 from nmes.references import RUN_DURATION_S, STEP_DEG
 
@@ -85,6 +93,56 @@ def _session_ready(db: Session, session: TherapySession, kind: str) -> None:
         raise _busy(session.id, active)
 
 
+SYSTEM_ACTOR = audit.Actor(kind="system", id=None, name="run planning")
+RESTED_KINDS = ("identification", "controlled")
+"""The runs that wait for the clinic's rest after the session's last stimulating run (a rho
+search rests between its own steps on the bridge; a single rho step is 4 s)."""
+
+
+def rest_left_s(db: Session, *, session: TherapySession,
+                now: dt.datetime | None = None) -> tuple[float, Run | None]:
+    """Seconds of the clinic's rest still to pass before the session's next identification or
+    controlled run (0 when rested), and the run that stimulated last (None if none did)."""
+    last = db.scalars(select(Run).where(
+        Run.session_id == session.id, Run.status.in_(RUN_FINISHED), Run.n_samples > 0)
+        .order_by(Run.id.desc()).limit(1)).first()
+    if last is None:
+        return 0.0, None
+    ended = last.ended_at or last.finished_at
+    if ended is None:
+        return 0.0, last
+    rest_s = clinic_rest_s(db, session)
+    passed_s = ((now or utcnow()) - ended).total_seconds()
+    return max(0.0, rest_s - passed_s), last
+
+
+def clinic_rest_s(db: Session, session: TherapySession) -> float:
+    """The rest between runs of the session's clinic (s)."""
+    rest = db.scalar(select(Clinic.rest_between_runs_s).where(
+        Clinic.id == session.patient.clinic_id))
+    return float(rest if rest is not None else REST_BETWEEN_RUNS_S)
+
+
+def _require_rest(db: Session, session: TherapySession, kind: str, override: Any,
+                  actor: audit.Actor | None) -> None:
+    """409 naming the time left while the clinic's rest since the last stimulation runs; a
+    clinician's reason (``rest_override_reason``) lets the run start sooner, audited."""
+    left_s, last = rest_left_s(db, session=session)
+    if left_s <= 0 or last is None:
+        return
+    rest_s = clinic_rest_s(db, session)
+    reason = override.strip() if isinstance(override, str) else ""
+    if not reason:
+        raise ConflictError(
+            f"the patient rests {rest_s:.0f} s between runs: {left_s:.0f} s left since run "
+            f"{last.id} ended; plan the {kind} run then, or give rest_override_reason to start "
+            "sooner", rest_left_s=round(left_s, 1), rest_s=rest_s, last_run_id=last.id)
+    audit.record(db, actor=actor or SYSTEM_ACTOR, action="override_rest",
+                 resource="session", resource_id=session.id, patient_id=session.patient_id,
+                 detail={"kind": kind, "rest_left_s": round(left_s, 1), "rest_s": rest_s,
+                         "reason": reason[:500], "last_run_id": last.id})
+
+
 def active_run_id(db: Session, *, session_id: int) -> int | None:
     """The session's planned-or-active run (at most one: a unique index holds it)."""
     return db.scalar(select(Run.id).where(Run.session_id == session_id,
@@ -112,17 +170,22 @@ def _chosen_gains(db: Session, session: TherapySession, reference: str,
 
 def plan_run(
     db: Session, *, session: TherapySession, kind: str, created_by_id: int | None,
-    params: Mapping[str, Any],
+    params: Mapping[str, Any], actor: audit.Actor | None = None,
 ) -> Run:
     """Plan a run of ``kind`` in the step of the session that allows it.
 
     ``params`` by kind: rho_test ``mode`` (single|auto), ``pw_us`` (single), ``pw_upper_us``;
     identification ``seed``, ``duration_s``; controlled ``reference``, ``gains_source``,
-    ``gains`` (empirical), ``tuning_result_id`` (tuned), ``duration_s``, ``tau_s``.
+    ``gains`` (empirical), ``tuning_result_id`` (tuned), ``duration_s``, ``tau_s``;
+    identification and controlled runs wait for the clinic's rest after the session's last
+    stimulating run (409 naming the time left) unless ``rest_override_reason`` says why not,
+    which ``actor`` is audited for.
     """
     if kind not in KIND_STATE:
         raise InvalidError(f"kind must be one of {', '.join(KIND_STATE)}, got {kind!r}")
     _session_ready(db, session, kind)
+    if kind in RESTED_KINDS:
+        _require_rest(db, session, kind, params.get("rest_override_reason"), actor)
     condition = session.patient.condition
     run = Run(patient_id=session.patient_id, session_id=session.id, device_id=session.device_id,
               kind=kind, current_ma=session.current_ma, frequency_hz=session.frequency_hz,
