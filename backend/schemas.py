@@ -10,7 +10,7 @@ from fastapi import Path
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, computed_field
 
 from backend.services.recording_store import MAX_CHUNK_SAMPLES, MAX_CHUNKS
-from backend.services.run_text import stall_text
+from backend.services.run_text import stall_text, timing_flag
 from nmes.control import STIMULATOR_PW_LIMIT_US
 
 MAX_ID = 2_147_483_647
@@ -461,6 +461,13 @@ class RunOut(Orm):
         """A ``deadline_missed`` stop's account in words: how long the PW was held and where
         the time went (from the bridge's ``timing.stall``)."""
         return stall_text(self.timing) if self.stop_cause == "deadline_missed" else None
+
+    @computed_field  # type: ignore[prop-decorator]
+    @property
+    def timing_flag(self) -> dict[str, Any] | None:
+        """Set when the bridge missed more than 0.1 % of the run's ticks: the count, the
+        share and the account in words (:func:`backend.services.run_text.timing_flag`)."""
+        return timing_flag(self.timing, self.n_samples)
 
 
 class VoidIn(BaseModel):

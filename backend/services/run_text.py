@@ -87,6 +87,36 @@ def stall_text(timing: dict[str, Any] | None) -> str | None:
         return None
 
 
+MISSED_TICKS_MAX_FRACTION = 0.001
+"""The share of a run's control ticks the bridge may miss (0.1 %); above it the run is marked."""
+
+
+def timing_flag(timing: dict[str, Any] | None, n_samples: int) -> dict[str, Any] | None:
+    """A run whose bridge missed more than :data:`MISSED_TICKS_MAX_FRACTION` of its ticks:
+    ``missed_deadlines``, ``ticks``, ``fraction`` and the account in words (None otherwise).
+
+    A missed tick held the previous PW one tick longer (the samples record what the
+    stimulator held, so such a run stays training data, its metrics stand); the mark says
+    the loop did not run at its rate, so that a run is not read as the controller's alone.
+    """
+    t = timing or {}
+    missed = int(t.get("missed_deadlines") or 0)
+    if n_samples <= 0 or missed / n_samples <= MISSED_TICKS_MAX_FRACTION:
+        return None
+    fraction = missed / n_samples
+    words = (f"The control loop missed {missed} of {n_samples} ticks ({100 * fraction:.2f} %, "
+             f"more than the {100 * MISSED_TICKS_MAX_FRACTION:.1f} % a run may miss): the PW "
+             "was held longer than one tick there.")
+    if t.get("tick_p99_ms") is not None and t.get("jitter_ms") is not None:
+        words += (f" A tick's work took {float(t['tick_p99_ms']):.1f} ms at the 99th "
+                  f"percentile and it woke up to {float(t['jitter_ms']):.1f} ms late.")
+    detail = stall_text(t)
+    if detail:
+        words += " " + detail
+    return {"missed_deadlines": missed, "ticks": n_samples, "fraction": fraction,
+            "text": words + " Check what else runs on the bridge PC."}
+
+
 def host_froze(stall: dict[str, Any] | None) -> bool:
     """Whether a stall's account shows the bridge's machine stopped by its hypervisor: the
     steal time counted around the stall covers most of the held PW (steal is counted over all

@@ -701,7 +701,10 @@ def stop_command(run: Run | Row[Any]) -> dict[str, Any]:
 
 
 def training_runs(db: Session, *, patient_id: int) -> list[Run]:
-    """The patient's training data (SPEC s. 2): identification runs and tuned-gain runs."""
+    """The patient's training data (SPEC s. 2): identification runs and tuned-gain runs.
+
+    A run marked for missed ticks (:func:`backend.services.run_text.timing_flag`) stays in:
+    its samples record the PW the stimulator held, so the model learns what happened."""
     return list(db.scalars(select(Run).where(
         Run.patient_id == patient_id, Run.role.in_(("identification", "tuned")),
         Run.status.in_(RUN_FINISHED), Run.n_samples > 0,
