@@ -158,7 +158,8 @@ def test_tuning_page_says_when_no_candidate_reaches_the_reference(world: World,
     page = world.client("clinician").get(f"/sessions/{s.id}/tuning")
     assert page.status_code == 200
     assert 'id="no-tracking-step"' in page.text and 'id="no-tracking-sine"' not in page.text
-    assert "out of reach with the upper bound of 390 µs" in page.text
+    # set_rho without a bound: the platform's rule for rho_max 390 us (the stimulator's 400)
+    assert "out of reach with the upper bound of 400 µs" in page.text
     assert "Training the model and tuning the gains for this session (job" in page.text
     sine, step = _cells(page.text, "sine"), _cells(page.text, "step")
     # without stored responses the tuner's flag decides; a penalised cost is never shown
