@@ -263,7 +263,8 @@ def _tuning_view(db: Session, session: TherapySession) -> list[dict[str, Any]]:
     for _, tr in sorted(latest.items()):
         rec = recommendation(tr, session_number=session.number, today=session_today(session))
         out.append({"id": tr.id, "reference": tr.reference, "candidates": tr.candidates,
-                    "shown": candidate_views(tr), "proposal": proposal_view(tr, rec["index"]),
+                    "shown": candidate_views(tr, rec["index"]),
+                    "proposal": proposal_view(tr, rec["index"]),
                     "incumbent": incumbent_view(tr), "recommendation": rec,
                     "preselected": rec["index"], "chosen_index": tr.chosen_index,
                     "settings": tr.settings,

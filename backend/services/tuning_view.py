@@ -75,12 +75,14 @@ def _as_genes(gains: dict[str, float]) -> list[float]:
     return [float(gains[k]) for k in GAIN_NAMES]
 
 
-def candidate_views(tr: TuningRecord) -> list[dict[str, Any]]:
+def candidate_views(tr: TuningRecord, picked: int | None = None) -> list[dict[str, Any]]:
     """The distinct candidates of a tuning result, best first, as the page shows them.
 
     Each keeps its ``index`` in ``tr.candidates`` (what the choose endpoint takes) and says
-    how many near-duplicates it stands for (``merged``).
+    how many near-duplicates it stands for (``merged``). The preselected one (``picked``,
+    default the chosen one) is always on the page.
     """
+    keep = tr.chosen_index if picked is None else picked
     shown: list[dict[str, Any]] = []
     for i, c in enumerate(tr.candidates):
         if c.get("source") == PROPOSAL_SOURCE:  # shown apart (proposal_view)
@@ -101,10 +103,12 @@ def candidate_views(tr: TuningRecord) -> list[dict[str, Any]]:
         view["shown_cost"] = cost if view["tracks"] and cost is not None \
             and cost < NON_TRACKING_COST else None
         shown.append(view)
-    if tr.chosen_index is not None and all(v["index"] != tr.chosen_index for v in shown) \
-            and tr.candidates[tr.chosen_index].get("source") != PROPOSAL_SOURCE:
-        c = tr.candidates[tr.chosen_index]  # the chosen one is always on the page
-        shown.append({**c, "index": tr.chosen_index, "merged": 0, "shown_cost": None,
+    if keep is not None and 0 <= keep < len(tr.candidates) \
+            and all(v["index"] != keep for v in shown) \
+            and tr.candidates[keep].get("source") != PROPOSAL_SOURCE:
+        c = tr.candidates[keep]  # the preselected one is always on the page
+        shown.append({**c, "index": keep, "merged": 0, "shown_cost": None,
+                      "incumbent": _is_incumbent(tr, c.get("gains") or {}),
                       **model_tracking(c, tr.settings, tr.reference)})
     return shown
 

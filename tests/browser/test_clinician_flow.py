@@ -157,6 +157,9 @@ def do_tuning(page: Any, shots: Shots, *, expect_prepared: bool) -> None:
     sine_tuning = page.get_attribute(".candidates[data-reference=sine]", "data-tuning")
     n_sine = page.locator(f"[id^='pick-{sine_tuning}-']:not([id$='-bayes'])").count()
     assert n_sine >= 1, "no sine candidate to pick"
+    # one recommendation per reference on top; another pick is behind the reference's details
+    assert page.locator(".recommendations .recommendation").count() == 2
+    page.click("#details-sine > summary")
     page.focus(f"#pick-{sine_tuning}-{min(1, n_sine - 1)}")
     page.keyboard.press("Space")
     shots(page, "tuning_candidates")

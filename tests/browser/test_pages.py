@@ -236,7 +236,8 @@ def test_a_model_worse_than_persistence_or_its_predecessor_is_flagged(world: Wor
                                       run_ids=[], metrics=metrics)
     db.commit()
     text = world.client("clinician").get(f"/sessions/{s.id}/tuning").text
-    warnings = re.findall(r'class="banner warn model-warning">(.*?)</p>', text)
+    assert "The patient's model is not reliable yet" in text  # one line, the reasons folded
+    warnings = re.findall(r'class="model-warning">(.*?)</p>', text)
     assert any("worse than its mean angle" in w and "-0.156" in w for w in warnings)
     assert any("above persistence" in w for w in warnings)
     assert any("worse than v1" in w for w in warnings)

@@ -51,6 +51,8 @@ def test_the_proposal_is_shown_preselected_drawn_and_chosen(stack: Stack) -> Non
         login(page, stack, "clin_a")
         page.goto(f"{stack.url}/sessions/{sid}")
         page.wait_for_url(re.compile(r".*/tuning$"))
+        assert page.get_attribute("#recommendation-sine", "data-kind") == "proposal"
+        page.click("#details-sine > summary")  # the optimiser's figures are folded
         prop = page.locator("#bayes-table-sine .bayes-proposal")
         assert prop.locator(".expected-rmse").inner_text() == "3.40"
         assert prop.locator(".rmse-interval").inner_text() == "2.10–5.60"

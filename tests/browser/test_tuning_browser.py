@@ -80,6 +80,7 @@ def test_the_candidates_are_judged_as_a_run_would_be(stack: Stack) -> None:
         login(page, stack, "clin_a")
         page.goto(f"{stack.url}/sessions/{sid}")
         page.wait_for_url(re.compile(r".*/tuning$"))
+        page.click("#details-sine > summary")  # the candidates are folded under the recommendation
         table = page.locator("#cand-table-sine tbody tr")
         assert table.count() == 5  # 8 candidates, the near-duplicate merged, at most 5 shown
         rows = [table.nth(i).inner_text() for i in range(table.count())]

@@ -81,7 +81,16 @@ if (form) {
   form.addEventListener("change", (ev) => {
     const tr = data.tuning.find((t) => ev.target.name === `pick-${t.id}`);
     if (tr) plotCandidates(tr);
+    // the button says whether it runs the recommendation or the clinician's own pick
+    const own = data.tuning.some((t) => Number(document.querySelector(`input[name=pick-${t.id}]:checked`)?.value ?? t.preselected) !== t.preselected);
+    $("use-gains").textContent = own ? "Use the picked gains and continue" : $("use-gains").dataset.defaultLabel;
   });
+  // a plot drawn while its details were closed takes its width when they open
+  for (const el of document.querySelectorAll("details.tuning-details")) {
+    el.addEventListener("toggle", () => {
+      if (el.open) for (const p of el.querySelectorAll("[id^=cand-plot-]")) window.Plotly.Plots.resize(p);
+    });
+  }
   form.addEventListener("submit", async (ev) => {
     ev.preventDefault();
     const btn = $("use-gains");
