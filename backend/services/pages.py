@@ -39,7 +39,7 @@ from backend.services.tuning_view import (
     proposal_view,
     recommendation,
 )
-from backend.states import RUN_ACTIVE, RUN_FINISHED, page_vocabulary
+from backend.states import JOB_PENDING, RUN_ACTIVE, RUN_FINISHED, page_vocabulary
 from nmes import paper
 from nmes.control import STIMULATOR_PW_LIMIT_US
 from nmes.paper import IDENTIFICATION_RUN_S, THETA_MIN_DEG
@@ -309,6 +309,7 @@ def wizard_page(db: Session, *, session: TherapySession) -> dict[str, Any]:
     advice = sessions.RHO_ADVICE_FRACTION
     views = [run_view(r) for r in run_list]
     ended = [v for v in views if v["status"] in RUN_FINISHED]
+    tuning, jobs = _tuning_view(db, session), _session_jobs(db, session)
     return {
         "session": session, "patient": patient, "runs": views,
         "last_run": ended[-1] if ended else None,
@@ -329,7 +330,10 @@ def wizard_page(db: Session, *, session: TherapySession) -> dict[str, Any]:
         "controlled_s": RUN_DURATION_S[patient.condition],
         "empirical_gains": paper.gains_dict(paper.empirical_gains(session.number)),
         "empirical_set": empirical_set(session), "rest": rest_view(db, session=session),
-        "tuning": _tuning_view(db, session), "jobs": _session_jobs(db, session),
+        "tuning": tuning, "jobs": jobs,
+        # gains tuned for other rho values while their re-tune for today runs: wait for it
+        "retuning": any(t["recommendation"]["stale"] for t in tuning)
+        and any(j["kind"] == "tune_gains" and j["state"] in JOB_PENDING for j in jobs),
         "rho_rest_s": RHO_REST_S, "rho_search_steps": RHO_SEARCH_MAX_STEPS,
         "rho_search_s": runs_service.RHO_AUTO_MAX_S, "transient_s": TRANSIENT_S,
         "in_band_fraction": IN_BAND_FRACTION,

@@ -150,6 +150,9 @@ def do_tuning(page: Any, shots: Shots, *, expect_prepared: bool) -> None:
         shots(page, "tuning_progress")
         page.wait_for_selector("#choose-form", timeout=600_000)
     page.wait_for_load_state("load")
+    # a later session's gains tuned for the last session's rho are tuned again for today's
+    # first: the page waits for that job and reloads (the button is disabled meanwhile)
+    page.wait_for_selector("#use-gains:not([disabled])", timeout=600_000)
     page.wait_for_timeout(1000)
     assert page.locator(".candidates").count() == 2  # sine and step
     # pick the second-best sine candidate from the keyboard (the only one when the tuner's
@@ -295,11 +298,15 @@ def test_two_sessions_and_admin_history(stack: Stack, browser: Any, shots_root: 
     do_setup_and_motor_point(page, shots, stored_spot=True)
     do_rho_tests(page, shots)
     assert page.url.endswith("/tuning")  # later sessions skip the identification run
-    # the prepared gains come with the Bayesian optimiser's view of session 1's runs
+    # the prepared gains come with the Bayesian optimiser's view of session 1's runs (once
+    # they are tuned again for today's rho, when it moved)
     page.wait_for_selector("#choose-form")
+    page.wait_for_selector("#use-gains:not([disabled])", timeout=600_000)
+    page.wait_for_load_state("load")
     for ref in ("sine", "step"):
         assert page.locator(f"#bayes-table-{ref}, #bayes-none-{ref}").count() == 1, ref
     if page.locator("#bayes-table-sine").count():
+        page.click("#details-sine > summary")  # the optimiser's figures are folded
         assert page.locator("#bayes-table-sine .bayes-model_best").count() == 1
         assert page.inner_text("#bayes-table-sine .bayes-proposal .expected-rmse").strip()
         shots(page, "tuning_bayes")
