@@ -594,8 +594,8 @@ class RhoResultIn(BaseModel):
 
 StopCause = Literal["patient_button", "browser_stop", "angle_missing", "angle_frozen",
                     "angle_out_of_range", "deadline_missed", "link_lost", "tracking_lost",
-                    "duration_limit", "bridge_error", "bridge_restart", "bridge_shutdown",
-                    "plan_refused"]
+                    "duration_limit", "bridge_error", "electrode_error", "stimulator_lost",
+                    "stop_unconfirmed", "bridge_restart", "bridge_shutdown", "plan_refused"]
 
 
 class FinishIn(BaseModel):

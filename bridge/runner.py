@@ -263,9 +263,12 @@ class Runner:
     def execute(self, plan: RunPlan, sink: SampleSink) -> RunEnd:
         """Run ``plan`` to its end or its first stop cause; samples go to ``sink``.
 
-        Never raises for a failing driver, during the run or when arming it (a stimulator
-        that refuses its initialisation): the run stops with cause ``bridge_error`` (the
-        exception is logged), stimulation off.
+        Never raises for a failing driver, during the run, when arming it (a stimulator
+        that refuses its initialisation) or when stopping it: the run stops with the cause
+        the driver's exception names (its ``stop_cause``: ``electrode_error``,
+        ``stimulator_lost``, ``stop_unconfirmed``), else ``bridge_error`` (the exception is
+        logged), stimulation off. A stop the stimulator cannot confirm makes even a
+        completed run ``stopped`` with the stop's cause.
         """
         program = build_program(plan)
         monitor = SafetyMonitor(
@@ -275,15 +278,32 @@ class Runner:
             try:
                 self.stimulator.arm(pw_upper_us=plan.pw_upper_us, current_ma=plan.current_ma,
                                     frequency_hz=plan.frequency_hz)
-            except Exception:  # e.g. the stimulator refuses its initialisation
+            except Exception as exc:  # e.g. the stimulator refuses its initialisation
                 log.exception("run %s: the stimulator could not be armed", plan.run_id)
-                return RunEnd(run_id=plan.run_id, status="stopped",
-                                  stop_cause=StopCause.BRIDGE_ERROR.value, stop_t_s=0.0,
-                                  n_samples=0, timing=TimingStats.from_samples([], [], 0))
-            with _gc_paused(self.pause_gc):
-                return self._loop(plan, program, monitor, sink)
-        finally:
+                end = RunEnd(run_id=plan.run_id, status="stopped",
+                             stop_cause=stop_cause_of(exc).value, stop_t_s=0.0,
+                             n_samples=0, timing=TimingStats.from_samples([], [], 0))
+            else:
+                with _gc_paused(self.pause_gc):
+                    end = self._loop(plan, program, monitor, sink)
+        except BaseException:
+            self._stop_stimulator(plan.run_id)
+            raise
+        failure = self._stop_stimulator(plan.run_id)
+        if failure is not None:
+            end = replace(end, status="stopped", stop_cause=failure.value,
+                          stop_t_s=end.stop_t_s if end.stop_t_s is not None
+                          else plan.duration_s)
+        return end
+
+    def _stop_stimulator(self, run_id: int) -> StopCause | None:
+        """PW 0 and the driver's stop; the cause its failure means, None when it stopped."""
+        try:
             self.stimulator.stop()
+        except Exception as exc:
+            log.error("run %s: the stimulator's stop failed: %s", run_id, exc)
+            return stop_cause_of(exc, StopCause.STOP_UNCONFIRMED)
+        return None
 
     def _loop(self, plan: RunPlan, program: RunProgram, monitor: SafetyMonitor,
               sink: SampleSink) -> RunEnd:
@@ -356,10 +376,14 @@ class Runner:
                     if hook is not None:
                         hook(t, ref, angle, pw)
                     t_hooked = clock.now()
-                except Exception:
-                    log.exception("run %s: error in tick at t=%.3f s", plan.run_id, t)
+                except Exception as exc:
+                    cause = stop_cause_of(exc)
+                    if cause is StopCause.BRIDGE_ERROR:
+                        log.exception("run %s: error in tick at t=%.3f s", plan.run_id, t)
+                    else:  # a device's own report (electrode, lost stimulator): no traceback
+                        log.error("run %s: %s at t=%.3f s: %s", plan.run_id, cause.value, t,
+                                  exc)
                     stim.set_pw_us(0.0)
-                    cause = StopCause.BRIDGE_ERROR
                     break
                 compute_s.append(time.perf_counter() - c0)
                 late_s.append(woke - deadline)
@@ -393,6 +417,17 @@ class Runner:
             stop_cause=cause.value if cause else None, stop_t_s=t if cause else None,
             n_samples=n_recorded, timing=timing, rho_result=rho, stop_latency_s=latency,
             stall=stall)
+
+
+def stop_cause_of(exc: BaseException,
+                  default: StopCause = StopCause.BRIDGE_ERROR) -> StopCause:
+    """The stop cause a driver's exception names (its ``stop_cause`` attribute), else
+    ``default``."""
+    cause = getattr(exc, "stop_cause", None)
+    try:
+        return StopCause(cause) if cause is not None else default
+    except ValueError:
+        return default
 
 
 @contextmanager

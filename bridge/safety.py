@@ -50,6 +50,13 @@ class StopCause(StrEnum):
     TRACKING_LOST = "tracking_lost"
     DURATION_LIMIT = "duration_limit"
     BRIDGE_ERROR = "bridge_error"
+    ELECTRODE_ERROR = "electrode_error"
+    """The stimulator reported an electrode error (an electrode off, a broken lead)."""
+    STIMULATOR_LOST = "stimulator_lost"
+    """The stimulator stopped answering or its port went away (USB cable, power)."""
+    STOP_UNCONFIRMED = "stop_unconfirmed"
+    """The stimulator did not confirm the stop: the bridge fell silent so that the device's own
+    watchdog ends stimulation (docs/hardware.md, "The stop path")."""
     BRIDGE_RESTART = "bridge_restart"
     BRIDGE_SHUTDOWN = "bridge_shutdown"
     PLAN_REFUSED = "plan_refused"
@@ -58,7 +65,9 @@ class StopCause(StrEnum):
 BACKEND_CAUSES = frozenset({
     "patient_button", "browser_stop", "angle_missing", "angle_frozen", "angle_out_of_range",
     "deadline_missed", "link_lost", "tracking_lost", "duration_limit", "bridge_error"})
-"""Causes the device API documents; the bridge's own extra ones fall back to bridge_error."""
+"""Causes every backend version knows; the others (the bridge's own, and the device causes
+added later) are sent as they are and fall back to bridge_error where a backend answers 422
+(:class:`bridge.uploader.Uploader`)."""
 
 
 MAX_PW_HOLD_LIMIT_S = 0.25

@@ -40,6 +40,21 @@ STOP_CAUSES: dict[str, tuple[str, str]] = {
                        "Repeat with a longer plan, or record the values by hand."),
     "bridge_error": ("Stopped: an error on the bridge (driver or stimulator).",
                      "Look at the bridge's log, check the stimulator, then repeat."),
+    "electrode_error": ("Stopped: the stimulator reported an electrode error (an electrode "
+                        "came off, dried out, or its lead is broken); it stopped the pulses "
+                        "itself.",
+                        "Check the electrodes' contact and gel and their leads, then repeat."),
+    "stimulator_lost": ("Stopped: the bridge lost the stimulator (its USB cable came out, it "
+                        "was switched off, or it stopped answering); the stimulator's own "
+                        "watchdog ends the pulses within 1.5 s.",
+                        "Check the stimulator's USB cable and power. The bridge reconnects "
+                        "by itself once the stimulator is back; then repeat the run."),
+    "stop_unconfirmed": ("Stopped, but the stimulator did not confirm the stop: the bridge "
+                         "stopped talking to it so that its own watchdog ends the pulses "
+                         "within 1.5 s.",
+                         "Make sure the stimulator shows no stimulation before anything "
+                         "else; check its cable. If it happens again, have the stimulator "
+                         "checked before the next session."),
     "bridge_restart": ("Stopped: the bridge was restarted during the run.",
                        "Repeat the run."),
     "bridge_shutdown": ("Stopped: the bridge program was shut down during the run.",

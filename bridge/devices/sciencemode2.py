@@ -37,6 +37,21 @@ CURRENT_MAX_MA = 126
 """Largest current of the device (2 mA steps)."""
 MAIN_INTERVAL_MIN_MS = 8.0
 MAIN_INTERVAL_MAX_MS = 1024.5
+MAIN_INTERVAL_STEP_MS = 0.5
+"""The main stimulation interval is coded in 0.5 ms steps from 1 ms: 33 Hz is delivered as
+1000 / 30.5 ms = 32.8 Hz (:func:`delivered_frequency_hz`)."""
+
+PROTOCOL_VERSION = 1
+"""The ScienceMode2 version byte of the device's Init that this framing is written for."""
+MAX_RESPONSE_S = 0.1
+"""The device's maximum response time to a command (the protocol description)."""
+DEVICE_WATCHDOG_S = 1.2
+"""With no command for this long the device stops stimulating, resets its modes and asks for
+the Init handshake again."""
+
+MODE_START, MODE_INITIALISED, MODE_RUNNING = 0, 1, 2
+"""Modes of GetStimulationModeAck: start mode (no stimulation), channel list mode initialised,
+channel list mode started."""
 
 
 class Command(IntEnum):
@@ -218,7 +233,12 @@ def main_interval_coded(frequency_hz: float) -> int:
         raise ValueError(f"frequency {frequency_hz:g} Hz needs a period of {period_ms:.2f} ms, "
                          f"outside the RehaStim2's {MAIN_INTERVAL_MIN_MS:g} .. "
                          f"{MAIN_INTERVAL_MAX_MS:g} ms")
-    return round((period_ms - 1.0) * 2.0)
+    return round((period_ms - 1.0) / MAIN_INTERVAL_STEP_MS)
+
+
+def delivered_frequency_hz(frequency_hz: float) -> float:
+    """The frequency the device delivers for ``frequency_hz`` (its period on the 0.5 ms grid)."""
+    return 1000.0 / (1.0 + main_interval_coded(frequency_hz) * MAIN_INTERVAL_STEP_MS)
 
 
 def init_channel_list_params(channels: list[int], frequency_hz: float, *,

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import random
 import threading
 import time
 import tty
@@ -74,7 +75,7 @@ def open_pty_held() -> tuple[int, int, str]:
 
 @dataclass
 class Update:
-    """One StartChannelListMode the emulator accepted: when, and what per channel."""
+    """One StartChannelListMode the emulator executed: when, and what per channel."""
 
     t_s: float
     pw_us: int
@@ -82,33 +83,77 @@ class Update:
 
 
 @dataclass
+class Pulse:
+    """One stimulating pulse the device delivered (PW > 0 and current > 0)."""
+
+    t_s: float
+    pw_us: int
+    current_ma: int
+
+
+LOSE_ALL = -1
+"""In :attr:`RehaStim2Emulator.lose_frames` / ``lose_acks``: every one from now on."""
+
+
+def device_response_s(rng: random.Random) -> float:
+    """One response time of the device: 10 ms at least, 17 ms on average (Hasomed gives
+    10-24 ms on average), a tail up to the protocol's maximum of 100 ms."""
+    return min(0.010 + rng.expovariate(1.0 / 0.007), 0.100)
+
+
+@dataclass
 class RehaStim2Emulator:
     """A RehaStim2 in ScienceMode2 on a pty.
 
+    The device executes the commands in the order they arrive, each after a response time
+    drawn by :func:`device_response_s`, and answers each with its acknowledgement (packet
+    number echoed). Its stimulation is recorded pulse by pulse in :attr:`pulses` (on the
+    stimulation period's grid, from the state in force at each pulse): the tests assert on
+    what the device delivered, not on what the adapter believes.
+
     Parameters
     ----------
-    watchdog_s : the device stops stimulating when no command came for this long.
+    watchdog_s : with no command for this long the device stops stimulating, resets its
+        modes and asks for Init again (the RehaStim2: 1.2 s).
     init_every_s : the device repeats Init this often until the PC acknowledges it.
-    answer : False = the device goes silent (a pulled cable) from now on.
+    answer : False = the device goes silent (its answers are lost) from now on.
+    instant : answer at once (the old, flattering emulation; for framing tests only).
+    link : a path the emulator keeps as a symlink to its pty, as udev's
+        ``/dev/serial/by-id`` link: :meth:`unplug` removes it, :meth:`replug` points it at a
+        new pty.
+    seed : of the response times.
     """
 
-    watchdog_s: float = 1.0
+    watchdog_s: float = 1.2
     init_every_s: float = 0.2
     answer: bool = True
+    instant: bool = False
+    link: str | None = None
+    seed: int = 0
     violations: list[str] = field(default_factory=list)
     updates: list[Update] = field(default_factory=list)
+    pulses: list[Pulse] = field(default_factory=list)
     commands: list[int] = field(default_factory=list)
+    arrivals: list[tuple[float, int]] = field(default_factory=list)
+    """(time, command) of every frame that reached the device."""
     mode: int = START_MODE
     pw_us: int = 0
     current_ma: int = 0
     frequency_hz: float = 0.0
     watchdog_expired: int = 0
+    watchdog_expired_at: list[float] = field(default_factory=list)
     stops: int = 0
     refuse: dict[int, int] = field(default_factory=dict)
     """command -> a negative result code its next occurrence is answered with (once)."""
+    lose_frames: dict[int, int] = field(default_factory=dict)
+    """command -> how many of its next frames are lost on the way to the device (LOSE_ALL:
+    every one): the device never sees them (no effect, no answer, no watchdog reset)."""
+    lose_acks: dict[int, int] = field(default_factory=dict)
+    """command -> how many of its next acknowledgements are lost on the way back (the device
+    executed the command)."""
 
     def __post_init__(self) -> None:
-        self.master, self._slave, self.port = open_pty_held()
+        self._rng = random.Random(self.seed)
         self.connected = False
         self._expect_number: int | None = None
         self._last_cmd_s = time.monotonic()
@@ -118,14 +163,36 @@ class RehaStim2Emulator:
         self._escaped = False
         self._stopped_itself = False
         self._lock = threading.Lock()
+        self._queue: list[tuple[float, int, int, bytes]] = []  # due, number, command, params
+        self._next_pulse_s: float | None = None
+        self.active_channels: list[int] = []
+        self._plugged = False
+        self._plug()
         self._thread = threading.Thread(target=self._loop, name="rehastim-emulator",
                                         daemon=True)
         self._thread.start()
 
     # ---------------------------------------------------------------------- test controls
+    @property
+    def port(self) -> str:
+        """The path the adapter opens (the link, if any, else the pty)."""
+        return self.link or self.pty_path
+
     def stimulating(self) -> bool:
         """True while pulses with PW > 0 and current > 0 leave the device."""
         return self.mode == RUNNING and self.pw_us > 0 and self.current_ma > 0
+
+    def last_pulse_s(self) -> float | None:
+        """Time of the last stimulating pulse delivered so far (None: none yet)."""
+        with self._lock:
+            self._advance_pulses(time.monotonic())
+            return self.pulses[-1].t_s if self.pulses else None
+
+    def pulses_between(self, t0_s: float, t1_s: float) -> list[Pulse]:
+        """Stimulating pulses delivered in [t0_s, t1_s)."""
+        with self._lock:
+            self._advance_pulses(time.monotonic())
+            return [p for p in self.pulses if t0_s <= p.t_s < t1_s]
 
     def press_emergency_switch(self) -> None:
         """The patient hits the device's own emergency switch: stimulation stops."""
@@ -135,25 +202,74 @@ class RehaStim2Emulator:
         """The device stops on its own and says why (-1 emergency switch, -2 electrode,
         -3 stimulation module)."""
         with self._lock:
+            self._advance_pulses(time.monotonic())
             self._stop_stimulation()
             self._stopped_itself = True  # an update already on its way is no fault of the PC
             self._write(device_frame(0, STIM_ERROR, bytes((code & 0xFF,))))
+
+    def unplug(self) -> None:
+        """The USB cable comes out: the port and its path vanish; the device goes on
+        stimulating until its watchdog stops it."""
+        with self._lock:
+            if not self._plugged:
+                return
+            self._plugged = False
+            if self.link is not None:
+                with contextlib.suppress(OSError):
+                    os.unlink(self.link)
+            os.close(self._slave)
+            os.close(self.master)
+            self._buf, self._escaped = bytearray(), False
+
+    def replug(self) -> None:
+        """The cable goes back in: a new pty behind the same link."""
+        with self._lock:
+            self._plug()
 
     def close(self) -> None:
         """Stop the emulator thread and close the master side."""
         self._closing.set()
         self._thread.join(2.0)
-        os.close(self._slave)
-        os.close(self.master)
+        self.unplug()
 
     # ------------------------------------------------------------------------- device
+    def _plug(self) -> None:
+        self.master, self._slave, self.pty_path = open_pty_held()
+        if self.link is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self.link)
+            os.symlink(self.pty_path, self.link)
+        self._plugged = True
+
     def _write(self, data: bytes) -> None:
-        if self.answer:
+        if self.answer and self._plugged:
             with contextlib.suppress(OSError):
                 os.write(self.master, data)
 
     def _stop_stimulation(self) -> None:
         self.mode, self.pw_us = START_MODE, 0
+        self._next_pulse_s = None
+
+    def _advance_pulses(self, until_s: float) -> None:
+        """Deliver the pulses due before ``until_s`` with the state in force now."""
+        if self.mode != RUNNING or self._next_pulse_s is None or not self.frequency_hz:
+            return
+        period = 1.0 / self.frequency_hz
+        while self._next_pulse_s < until_s:
+            if self.pw_us > 0 and self.current_ma > 0:
+                self.pulses.append(Pulse(self._next_pulse_s, self.pw_us, self.current_ma))
+            self._next_pulse_s += period
+
+    def _watchdog(self, now: float) -> None:
+        expiry = self._last_cmd_s + self.watchdog_s
+        if self.connected and now > expiry:
+            self._advance_pulses(expiry)  # pulses end at the expiry, not when we notice
+            self.watchdog_expired += 1
+            self.watchdog_expired_at.append(expiry)
+            self._stop_stimulation()
+            self._queue.clear()
+            self.connected = False  # the device resets its modes and asks for Init again
+            self._expect_number = None
 
     def _loop(self) -> None:
         import select
@@ -162,23 +278,34 @@ class RehaStim2Emulator:
         while not self._closing.is_set():
             now = time.monotonic()
             with self._lock:
+                self._watchdog(now)
                 if not self.connected and now - last_init >= self.init_every_s:
                     self._write(device_frame(self._init_number, INIT, b"\x01"))
                     last_init = now
-                if (self.connected and self.mode != START_MODE
-                        and now - self._last_cmd_s > self.watchdog_s):
-                    self.watchdog_expired += 1
-                    self._stop_stimulation()
-            ready, _, _ = select.select([self.master], [], [], 0.01)
+                while self._queue and self._queue[0][0] <= now:
+                    due, number, command, params = self._queue.pop(0)
+                    self._advance_pulses(due)
+                    self._execute_and_answer(number, command, params)
+                self._advance_pulses(now)
+                plugged, master = self._plugged, self.master
+                wait = 0.005 if self._queue else 0.01
+            if not plugged:
+                time.sleep(0.01)
+                continue
+            try:
+                ready, _, _ = select.select([master], [], [], wait)
+            except (OSError, ValueError):  # unplugged meanwhile
+                continue
             if not ready:
                 continue
             try:
-                data = os.read(self.master, 4096)
+                data = os.read(master, 4096)
             except OSError:  # the slave side is closed: wait for the next open
                 time.sleep(0.01)
                 continue
             with self._lock:
-                self._receive(data)
+                if self._plugged and master == self.master:
+                    self._receive(data)
 
     def _receive(self, data: bytes) -> None:
         for b in data:
@@ -199,6 +326,29 @@ class RehaStim2Emulator:
                 self._escaped = b == STUFF
                 self._buf.append(b)
 
+    @staticmethod
+    def _unstuff(body: bytes) -> bytes | None:
+        data = bytearray()
+        it = iter(body)
+        for b in it:
+            if b == STUFF:
+                nxt = next(it, None)
+                if nxt is None:
+                    return None
+                data.append(nxt ^ KEY)
+            elif b in (F0, F_STOP):
+                return None
+            else:
+                data.append(b)
+        return bytes(data)
+
+    def _transfer_error(self, body: bytes) -> None:
+        """A frame that arrived damaged: the device answers the command it can still read
+        with result -1 (transfer error)."""
+        data = self._unstuff(body)
+        if data is not None and len(data) >= 2 and self.connected:
+            self._answer(data[0], data[1] + 1, bytes((TRANSFER_ERROR & 0xFF,)))
+
     def _frame(self, frame: bytes) -> None:
         if len(frame) < 8:
             self.violations.append(f"frame of {len(frame)} bytes: {frame!r}")
@@ -209,36 +359,43 @@ class RehaStim2Emulator:
         checksum, length, body = frame[2] ^ KEY, frame[4] ^ KEY, frame[5:-1]
         if length != len(body):
             self.violations.append(f"length {length} != {len(body)} stuffed data bytes")
+            self._transfer_error(body)
             return
         if checksum != crc8_bitwise(body):
             self.violations.append(f"bad checksum in {frame!r}")
+            self._transfer_error(body)
             return
-        data = bytearray()
-        it = iter(body)
-        for b in it:
-            if b == STUFF:
-                nxt = next(it, None)
-                if nxt is None:
-                    self.violations.append("frame ends with a stuffing byte")
-                    return
-                data.append(nxt ^ KEY)
-            elif b in (F0, F_STOP):
-                self.violations.append(f"unstuffed 0x{b:02X} in the data")
-                return
-            else:
-                data.append(b)
+        data = self._unstuff(body)
+        if data is None:
+            self.violations.append(f"bad stuffing in {frame!r}")
+            return
         if len(data) < 2:
             self.violations.append("no packet number and command")
             return
-        self._command(data[0], data[1], bytes(data[2:]))
+        self._arrive(data[0], data[1], bytes(data[2:]))
 
-    def _command(self, number: int, command: int, params: bytes) -> None:
-        self._last_cmd_s = time.monotonic()
+    @staticmethod
+    def _take(counts: dict[int, int], command: int) -> bool:
+        """One of ``command``'s losses (True), counted down."""
+        left = counts.get(command, 0)
+        if left == 0:
+            return False
+        if left > 0:
+            counts[command] = left - 1
+        return True
+
+    def _arrive(self, number: int, command: int, params: bytes) -> None:
+        if self._take(self.lose_frames, command):
+            return  # lost on the wire: the device never saw it
+        now = time.monotonic()
+        self._last_cmd_s = now
+        self.arrivals.append((now, command))
         self.commands.append(command)
         if command == INIT_ACK:
             if number != self._init_number or params != b"\x00":
                 self.violations.append(f"InitAck {number} {params!r} for Init {self._init_number}")
             self.connected = True
+            self._expect_number = None
             return
         if not self.connected:
             self.violations.append(f"command 0x{command:02X} before the Init handshake")
@@ -248,15 +405,27 @@ class RehaStim2Emulator:
         self._expect_number = (number + 1) % 256
         if command == WATCHDOG:
             return
+        # executed in order, each after its response time
+        due = now if self.instant else now + device_response_s(self._rng)
+        if self._queue:
+            due = max(due, self._queue[-1][0])
+        self._queue.append((due, number, command, params))
+
+    def _answer(self, number: int, command: int, params: bytes) -> None:
+        if self._take(self.lose_acks, command - 1):
+            return
+        self._write(device_frame(number, command, params))
+
+    def _execute_and_answer(self, number: int, command: int, params: bytes) -> None:
         if command in self.refuse:
             result, extra = self.refuse.pop(command), b""
         else:
             result, extra = self._execute(command, params)
         if result is None:
-            self._write(device_frame(number, UNKNOWN))
             self.violations.append(f"unknown command 0x{command:02X}")
+            self._write(device_frame(number, UNKNOWN, bytes((command,))))  # echoes it
             return
-        self._write(device_frame(number, command + 1, bytes((result & 0xFF,)) + extra))
+        self._answer(number, command + 1, bytes((result & 0xFF,)) + extra)
 
     def _execute(self, command: int, params: bytes) -> tuple[int | None, bytes]:
         if command == GET_MODE:
@@ -308,6 +477,8 @@ class RehaStim2Emulator:
                              f"current {current}")
         self.pw_us = 20 if 0 < pw < 20 else pw  # the firmware's minimum
         self.current_ma = current
+        if self.mode != RUNNING:  # the first pulse goes at once, then one per period
+            self._next_pulse_s = time.monotonic()
         self.mode = RUNNING
         self.updates.append(Update(time.monotonic(), pw, current))
         return OK

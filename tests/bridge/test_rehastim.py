@@ -172,8 +172,11 @@ def test_a_silent_device_never_blocks_the_tick_and_the_error_surfaces(
     with pytest.raises(StimulatorError, match="no acknowledgement"):
         assert wait_for(lambda: stim.error is not None)
         stim.set_pw_us(150.0)
-    stim.stop()  # must not raise although the device does not answer
-    assert stim.error is not None
+    with pytest.raises(StimulatorError, match="did not confirm the stop") as stopped:
+        stim.stop()  # returns within its deadline although the device does not answer
+    assert stopped.value.stop_cause == "stimulator_lost"  # it stopped answering
+    assert stim.error is not None and not stim.connected  # silent: the watchdog stops it
+    stim.stop()  # twice: nothing more to do, no error
 
 
 def test_a_refused_command_is_an_error_of_the_run(emulator: RehaStim2Emulator,
@@ -225,7 +228,7 @@ def test_a_killed_bridge_stops_stimulating_by_the_devices_watchdog(
     assert wait_for(emulator.stimulating, 10.0)
     processes.kill("stimulating-child")  # no stop, no goodbye
     assert wait_for(lambda: not emulator.stimulating(), 10.0)
-    assert emulator.watchdog_expired == 1 and emulator.stops == 1  # only the init's reset
+    assert emulator.watchdog_expired == 1 and emulator.stops == 0  # the watchdog, no stop
     assert emulator.violations == []
 
 
@@ -264,7 +267,7 @@ def test_a_refused_initialisation_stops_the_run_not_the_bridge(
     assert emulator.violations == []
 
 
-def test_a_device_error_mid_run_ends_the_run_with_bridge_error(
+def test_an_electrode_error_mid_run_ends_the_run_with_its_cause(
         emulator: RehaStim2Emulator, stim: RehaStim2Stimulator) -> None:
     from bridge.clock import SimulatedClock
     from bridge.drivers import Device, LatchingStopButton, SimulatedDevice
@@ -284,6 +287,6 @@ def test_a_device_error_mid_run_ends_the_run_with_bridge_error(
                     pause_gc=False, on_sample=electrode_off_at_1_s)
     outcome = runner.execute(RunPlan.from_json(controlled_plan(duration_s=3.0), OFFLINE),
                              ListSink())
-    assert (outcome.status, outcome.stop_cause) == ("stopped", "bridge_error")
+    assert (outcome.status, outcome.stop_cause) == ("stopped", "electrode_error")
     assert outcome.stop_t_s is not None and 1.0 < outcome.stop_t_s < 3.0
     assert not emulator.stimulating() and emulator.violations == []
