@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import os
 import random
+import termios
 import threading
 import time
 import tty
@@ -122,6 +123,7 @@ class RehaStim2Emulator:
         ``/dev/serial/by-id`` link: :meth:`unplug` removes it, :meth:`replug` points it at a
         new pty.
     seed : of the response times.
+    version : the protocol version byte of its Init.
     """
 
     watchdog_s: float = 1.2
@@ -130,6 +132,7 @@ class RehaStim2Emulator:
     instant: bool = False
     link: str | None = None
     seed: int = 0
+    version: int = 1
     violations: list[str] = field(default_factory=list)
     updates: list[Update] = field(default_factory=list)
     pulses: list[Pulse] = field(default_factory=list)
@@ -235,11 +238,21 @@ class RehaStim2Emulator:
     # ------------------------------------------------------------------------- device
     def _plug(self) -> None:
         self.master, self._slave, self.pty_path = open_pty_held()
+        self._raw_attrs = termios.tcgetattr(self._slave)
         if self.link is not None:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(self.link)
             os.symlink(self.pty_path, self.link)
         self._plugged = True
+
+    def _reset_termios(self) -> None:
+        """Back to the pty's own raw settings while no PC is connected: a pty drops the
+        parity flag pyserial sets (8E1), and pyserial's next open of it then fails (EINVAL);
+        a real USB tty has no such quirk. Harmless to an adapter that has it open (raw
+        either way; a pty has no baud rate)."""
+        if self._plugged:
+            with contextlib.suppress(OSError, termios.error):
+                termios.tcsetattr(self._slave, termios.TCSANOW, self._raw_attrs)
 
     def _write(self, data: bytes) -> None:
         if self.answer and self._plugged:
@@ -280,7 +293,8 @@ class RehaStim2Emulator:
             with self._lock:
                 self._watchdog(now)
                 if not self.connected and now - last_init >= self.init_every_s:
-                    self._write(device_frame(self._init_number, INIT, b"\x01"))
+                    self._reset_termios()
+                    self._write(device_frame(self._init_number, INIT, bytes((self.version,))))
                     last_init = now
                 while self._queue and self._queue[0][0] <= now:
                     due, number, command, params = self._queue.pop(0)
@@ -386,6 +400,8 @@ class RehaStim2Emulator:
 
     def _arrive(self, number: int, command: int, params: bytes) -> None:
         if self._take(self.lose_frames, command):
+            if self._expect_number is not None:  # a gap the test made, not the PC's fault
+                self._expect_number = (number + 1) % 256
             return  # lost on the wire: the device never saw it
         now = time.monotonic()
         self._last_cmd_s = now

@@ -6,6 +6,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
 from hypothesis import given
@@ -13,7 +14,16 @@ from hypothesis import strategies as st
 
 from bridge.devices import sciencemode2 as sm2
 from bridge.devices.rehastim import EmergencySwitch, RehaStim2Stimulator, StimulatorError
-from tests.bridge.emulators import RUNNING, START_MODE, RehaStim2Emulator, crc8_bitwise
+from tests.bridge.emulators import (
+    GET_MODE,
+    LOSE_ALL,
+    RUNNING,
+    START_CLM,
+    START_MODE,
+    STOP_CLM,
+    RehaStim2Emulator,
+    crc8_bitwise,
+)
 from tests.support import REPO_ROOT
 from tests.support.processes import Processes
 
@@ -290,3 +300,221 @@ def test_an_electrode_error_mid_run_ends_the_run_with_its_cause(
     assert (outcome.status, outcome.stop_cause) == ("stopped", "electrode_error")
     assert outcome.stop_t_s is not None and 1.0 < outcome.stop_t_s < 3.0
     assert not emulator.stimulating() and emulator.violations == []
+
+
+# ------------------------------------------------------------------------ the stop paths
+# Each asserts on the device's own record of the pulses it delivered (the emulator's), from
+# the moment the stop reached the adapter; the bounds are the issue's targets, which hold
+# with room to spare on an idle machine (a stop acked: ~40 ms; one stop lost: ~0.15 s;
+# every stop lost: <= 0.25 s + the device's 1.2 s watchdog).
+
+def stimulate(emulator: RehaStim2Emulator, stim: RehaStim2Stimulator,
+              pw_us: float = 200.0) -> None:
+    """Arm a run and stimulate at ``pw_us`` until the device delivers such pulses."""
+    arm(stim)
+    stim.set_pw_us(pw_us)
+    assert wait_for(lambda: emulator.last_pulse_s() is not None)
+
+
+def pulses_after(emulator: RehaStim2Emulator, t_s: float) -> float:
+    """Seconds from ``t_s`` to the last stimulating pulse the device delivered (<= 0: none
+    after it)."""
+    last = emulator.last_pulse_s()
+    assert last is not None
+    return last - t_s
+
+
+def test_a_stop_is_confirmed_by_the_devices_mode_and_pulses_cease(
+        emulator: RehaStim2Emulator, stim: RehaStim2Stimulator) -> None:
+    stimulate(emulator, stim)
+    stop_s = time.monotonic()
+    stim.stop()  # returns only once GetStimulationMode said start mode
+    assert emulator.mode == START_MODE and emulator.stops == 1
+    assert emulator.commands[-1] == GET_MODE
+    assert pulses_after(emulator, stop_s) <= 0.5
+    # PW 0 with current 0 went first, before the stop
+    assert (emulator.updates[-1].pw_us, emulator.updates[-1].current_ma) == (0, 0)
+    # between runs the device stays connected (watchdogs) and delivers nothing
+    idle_s = time.monotonic()
+    time.sleep(1.5 * emulator.watchdog_s)
+    assert emulator.pulses_between(idle_s, time.monotonic()) == []
+    assert emulator.watchdog_expired == 0 and stim.connected
+    assert emulator.violations == []
+
+
+def test_a_lost_stop_ack_is_answered_by_the_mode_query_without_a_retry(
+        emulator: RehaStim2Emulator, stim: RehaStim2Stimulator) -> None:
+    stimulate(emulator, stim)
+    emulator.lose_acks[STOP_CLM] = 1  # the device stopped; its answer is lost
+    stim.stop()
+    assert emulator.stops == 1 and emulator.mode == START_MODE
+    assert emulator.violations == []
+
+
+def test_a_lost_stop_is_retried_and_pulses_cease_within_half_a_second(
+        emulator: RehaStim2Emulator, stim: RehaStim2Stimulator) -> None:
+    stimulate(emulator, stim)
+    # the PW 0 updates and the first stop never reach the device: only the retry stops it
+    emulator.lose_frames.update({START_CLM: LOSE_ALL, STOP_CLM: 1})
+    stop_s = time.monotonic()
+    stim.stop()  # confirmed by the second attempt
+    assert emulator.stops == 1 and emulator.mode == START_MODE
+    assert pulses_after(emulator, stop_s) <= 0.5
+    assert emulator.watchdog_expired == 0
+    emulator.lose_frames.clear()
+    stimulate(emulator, stim)  # the next run works
+    stim.stop()
+    assert emulator.violations == []
+
+
+@pytest.mark.slow
+def test_a_stop_never_confirmed_falls_silent_so_the_devices_watchdog_ends_the_pulses(
+        emulator: RehaStim2Emulator, stim: RehaStim2Stimulator) -> None:
+    stimulate(emulator, stim)
+    emulator.lose_frames.update({START_CLM: LOSE_ALL, STOP_CLM: LOSE_ALL})  # it stimulates on
+    stop_s = time.monotonic()
+    with pytest.raises(StimulatorError, match="did not confirm the stop") as stopped:
+        stim.stop()
+    assert stopped.value.stop_cause == "stop_unconfirmed"
+    assert not stim.connected  # no watchdog fed, the port closed
+    assert wait_for(lambda: emulator.watchdog_expired == 1)
+    assert 0 < pulses_after(emulator, stop_s) <= 1.5  # ended by the device's watchdog
+    assert emulator.stops == 0 and not emulator.stimulating()
+    # the device asks for Init again; the adapter, which reopened the port, answers it
+    assert wait_for(lambda: stim.connected)
+    emulator.lose_frames.clear()
+    stimulate(emulator, stim)  # and the next run works
+    stim.stop()
+    assert emulator.violations == []
+
+
+def test_pw_0_does_not_wait_behind_an_update_awaiting_its_ack(
+        emulator: RehaStim2Emulator) -> None:
+    # an acknowledgement timeout far longer than the wait below: a PW 0 queued behind the
+    # unanswered update would not reach the device in time
+    stim = RehaStim2Stimulator(emulator.port, ack_timeout_s=30.0)
+    try:
+        stimulate(emulator, stim, 150.0)
+        assert wait_for(lambda: stim.device_pw_us == 150)
+        emulator.lose_acks[START_CLM] = 1
+        stim.set_pw_us(250.0)  # executed, but its answer never comes
+        assert wait_for(lambda: emulator.pw_us == 250)
+        stim.set_pw_us(0.0)  # a pause
+        assert wait_for(lambda: emulator.pw_us == 0)
+        assert (emulator.updates[-1].pw_us, emulator.updates[-1].current_ma) == (0, 0)
+        stim.stop()
+    finally:
+        stim.close()
+    assert emulator.violations == []
+
+
+def test_pw_0_and_the_stop_go_out_with_an_error_pending(
+        emulator: RehaStim2Emulator, stim: RehaStim2Stimulator) -> None:
+    stimulate(emulator, stim, 150.0)
+    emulator.refuse[START_CLM] = -8  # busy: the update is refused, the device goes on at 150
+    stim.set_pw_us(250.0)
+    assert wait_for(lambda: stim.error is not None)
+    assert emulator.stimulating() and emulator.pw_us == 150
+    stop_s = time.monotonic()
+    stim.set_pw_us(0.0)
+    stim.stop()
+    assert pulses_after(emulator, stop_s) <= 0.5 and emulator.mode == START_MODE
+    assert emulator.violations == []
+
+
+def test_an_electrode_error_ends_the_pulses_and_names_its_cause(
+        emulator: RehaStim2Emulator, stim: RehaStim2Stimulator) -> None:
+    stimulate(emulator, stim)
+    error_s = time.monotonic()
+    emulator.stimulation_error(-2)
+    assert wait_for(lambda: stim.error is not None)
+    with pytest.raises(StimulatorError, match="electrode") as raised:
+        stim.set_pw_us(200.0)
+    assert raised.value.stop_cause == "electrode_error"
+    stim.set_pw_us(0.0)
+    stim.stop()  # confirmed: the device is in start mode
+    assert pulses_after(emulator, error_s) <= 0.5
+    stimulate(emulator, stim)  # the next run clears the error
+    stim.stop()
+    assert emulator.violations == []
+
+
+@pytest.mark.slow
+def test_a_pulled_cable_ends_the_run_and_the_next_run_works_once_it_is_back(
+        tmp_path: Path) -> None:
+    emulator = RehaStim2Emulator(link=str(tmp_path / "usb-Hasomed_RehaStim2-if00"))
+    stim = RehaStim2Stimulator(emulator.port)
+    try:
+        stimulate(emulator, stim)
+        pulled_s = time.monotonic()
+        emulator.unplug()
+        assert wait_for(lambda: stim.error is not None)  # the reader's error, not silence
+        with pytest.raises(StimulatorError) as raised:
+            stim.set_pw_us(200.0)
+        assert raised.value.stop_cause == "stimulator_lost"
+        stim.set_pw_us(0.0)
+        with pytest.raises(StimulatorError) as stopped:
+            stim.stop()
+        assert stopped.value.stop_cause == "stimulator_lost"
+        assert wait_for(lambda: emulator.watchdog_expired == 1)
+        assert 0 < pulses_after(emulator, pulled_s) <= 1.5  # the device's watchdog
+        with pytest.raises(StimulatorError, match="not connected"):
+            arm(stim)  # no device: the run cannot start
+        emulator.replug()  # the same path, a new tty behind it
+        assert wait_for(lambda: stim.connected)
+        stimulate(emulator, stim)
+        stim.stop()
+        assert stim.reconnects == 1
+    finally:
+        stim.close()
+        emulator.close()
+    assert emulator.violations == []
+
+
+def test_an_init_of_another_protocol_version_is_not_answered() -> None:
+    emulator = RehaStim2Emulator(version=2)
+    try:
+        with pytest.raises(StimulatorError, match="protocol version 2"):
+            RehaStim2Stimulator(emulator.port, connect_timeout_s=0.5)
+        assert not emulator.connected
+    finally:
+        emulator.close()
+
+
+def test_the_emulator_answers_a_damaged_frame_with_minus_1_and_echoes_an_unknown_command(
+        emulator: RehaStim2Emulator) -> None:
+    import serial
+
+    port = serial.Serial(emulator.port, sm2.BAUD_RATE, parity=serial.PARITY_EVEN,
+                         timeout=0.05)
+    reader = sm2.FrameReader()
+
+    def next_packet() -> sm2.Packet:
+        """The device's next frame; its Init is answered on the way."""
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            for frame in reader.feed(port.read(64)):
+                packet = sm2.decode(frame)
+                if packet.command != sm2.Command.INIT:
+                    return packet
+                port.write(sm2.encode(packet.number, sm2.Command.INIT_ACK, b"\x00"))
+        raise AssertionError("the emulator did not answer")
+
+    try:
+        port.write(sm2.encode(0, sm2.Command.WATCHDOG))  # before the handshake: a violation
+        assert wait_for(lambda: bool(emulator.violations))
+        emulator.violations.clear()
+        while not emulator.connected:
+            next_packet_or_none = reader.feed(port.read(64))
+            for frame in next_packet_or_none:
+                packet = sm2.decode(frame)
+                port.write(sm2.encode(packet.number, sm2.Command.INIT_ACK, b"\x00"))
+        damaged = bytearray(sm2.encode(0, sm2.Command.GET_STIMULATION_MODE))
+        damaged[2] ^= 0x01  # the checksum damaged on the wire
+        port.write(bytes(damaged))
+        assert next_packet() == sm2.Packet(0, sm2.Command.GET_STIMULATION_MODE_ACK, b"\xff")
+        port.write(sm2.encode(1, 0x50))
+        assert next_packet() == sm2.Packet(1, sm2.Command.UNKNOWN_COMMAND, b"\x50")
+        assert [v.split(" ")[0] for v in emulator.violations] == ["bad", "unknown"]
+    finally:
+        port.close()
