@@ -41,6 +41,7 @@ than the controller asked for.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -280,10 +281,10 @@ class RehaStim2Stimulator:
         deadline = called_s + self.stop_confirm_s
         if self._sent_pw is not None:  # channel list mode was started: PW 0, current 0
             pause = sm2.start_channel_list_params([(0, 0)])
-            try:  # at once, not behind an update waiting for its acknowledgement
+            # at once, not behind an update waiting for its acknowledgement; a failure means
+            # the port is gone, and the attempts below fail fast as well
+            with contextlib.suppress(StimulatorError):
                 self._send(Command.START_CHANNEL_LIST_MODE, pause, track=False)
-            except StimulatorError:
-                pass  # the port is gone: the attempts below fail fast as well
         attempts = 0
         while (left := deadline - time.monotonic()) > 0:
             attempts += 1
@@ -597,9 +598,9 @@ class RehaStim2Stimulator:
         if pending is None or time.monotonic() - sent_s > self.ack_timeout_s:
             self._pending.pop(number, None)
             if self._initialised:
-                exc = self._fail(f"StartChannelListMode: no acknowledgement within "
-                                 f"{self.ack_timeout_s:g} s", StopCause.STIMULATOR_LOST)
-                log.error("RehaStim2 update: %s", exc)
+                timeout = self._fail(f"StartChannelListMode: no acknowledgement within "
+                                     f"{self.ack_timeout_s:g} s", StopCause.STIMULATOR_LOST)
+                log.error("RehaStim2 update: %s", timeout)
             return None
         return inflight
 

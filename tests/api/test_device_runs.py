@@ -444,3 +444,16 @@ def test_uploads_are_audited_once_per_run_stream_and_when_the_run_completes(
     # completes the run closes it and is audited
     assert [e["seq"] for e in sample_entries()] == [0, 5]
     assert db.get(Run, rid).status == "completed"  # type: ignore[union-attr]
+
+
+def test_every_stop_cause_of_the_bridge_is_accepted_and_explained_to_the_clinician():
+    from typing import get_args
+
+    from backend.schemas import StopCause as BackendCause
+    from backend.services.run_text import STOP_CAUSES, stop_text
+    from bridge.safety import StopCause
+
+    for cause in StopCause:
+        assert cause.value in get_args(BackendCause), cause
+        what, _ = STOP_CAUSES[cause.value]
+        assert (stop_text(cause.value, None) or {}).get("what") == what

@@ -302,6 +302,29 @@ def test_an_electrode_error_mid_run_ends_the_run_with_its_cause(
     assert not emulator.stimulating() and emulator.violations == []
 
 
+def test_a_stop_the_device_does_not_confirm_makes_even_a_completed_run_stopped(
+        emulator: RehaStim2Emulator, stim: RehaStim2Stimulator) -> None:
+    from bridge.clock import SimulatedClock
+    from bridge.drivers import Device, LatchingStopButton, SimulatedDevice
+    from bridge.plan import RunPlan
+    from bridge.runner import Runner
+    from tests.bridge.rig import OFFLINE, controlled_plan
+
+    clock = SimulatedClock()
+    knee = SimulatedDevice.from_preset("healthy", 3, clock)
+
+    def deaf_to_stops_at_the_end(t_s: float, ref: float, angle: float, pw: float) -> None:
+        if t_s >= 0.45:  # the last ticks: every PW update and stop from now on is lost
+            emulator.lose_frames.update({START_CLM: LOSE_ALL, STOP_CLM: LOSE_ALL})
+
+    runner = Runner(Device(stim, knee, LatchingStopButton()), clock, config=OFFLINE,
+                    pause_gc=False, on_sample=deaf_to_stops_at_the_end)
+    outcome = runner.execute(RunPlan.from_json(controlled_plan(duration_s=0.5), OFFLINE),
+                             ListSink())
+    assert (outcome.status, outcome.stop_cause) == ("stopped", "stop_unconfirmed")
+    assert not stim.connected  # silent: the device's watchdog ends it
+
+
 # ------------------------------------------------------------------------ the stop paths
 # Each asserts on the device's own record of the pulses it delivered (the emulator's), from
 # the moment the stop reached the adapter; the bounds are the targets, which hold

@@ -62,7 +62,8 @@ def test_a_run_stopped_for_a_cause_of_the_gains_counts_the_rest_as_out_of_band()
     assert not o.safe(SafetySettings(in_band_min=0.5))
 
 
-@pytest.mark.parametrize("cause", ["browser_stop", "link_lost", "bridge_error", "angle_frozen"])
+@pytest.mark.parametrize("cause", ["browser_stop", "link_lost", "bridge_error", "angle_frozen",
+                                   "electrode_error", "stimulator_lost", "stop_unconfirmed"])
 def test_a_run_stopped_early_for_another_cause_is_not_evidence(cause):
     assert run_evidence(_stored(_recording(400, 400), complete=False, cause=cause)) is None
 
