@@ -52,7 +52,7 @@ from typing import Any
 
 from bridge.devices import sciencemode2 as sm2
 from bridge.devices.sciencemode2 import Command, Packet
-from bridge.devices.serialport import open_serial
+from bridge.devices.serialport import USB_SERIAL_SYSFS, ftdi_latency_timer_ms, open_serial
 from bridge.safety import StopCause
 
 log = logging.getLogger(__name__)
@@ -113,12 +113,15 @@ class RehaStim2Stimulator:
     ack_timeout_s : how long a command may wait for its acknowledgement (:data:`ACK_TIMEOUT_S`).
     watchdog_s : a Watchdog is sent when nothing else was sent for this long.
     stop_confirm_s : the stop's confirmation deadline (:data:`STOP_CONFIRM_S`).
+    latency_sysfs : where the USB-serial latency timer is looked for (a fake tree in tests);
+        it is set to 1 ms where writable, with a warning when it stays larger.
     """
 
     def __init__(self, port: str | Any, *, channel: int = 1, max_pw_us: float = 400.0,
                  max_current_ma: float = sm2.CURRENT_MAX_MA, connect_timeout_s: float = 5.0,
                  ack_timeout_s: float = ACK_TIMEOUT_S, watchdog_s: float = 0.5,
-                 stop_confirm_s: float = STOP_CONFIRM_S) -> None:
+                 stop_confirm_s: float = STOP_CONFIRM_S,
+                 latency_sysfs: str = USB_SERIAL_SYSFS) -> None:
         if not 0 < max_pw_us <= sm2.PW_MAX_US:
             raise ValueError(f"max_pw_us must be in (0, {sm2.PW_MAX_US}] us")
         if not 0 < max_current_ma <= sm2.CURRENT_MAX_MA:
@@ -144,6 +147,10 @@ class RehaStim2Stimulator:
         self.last_stop_s: float | None = None
         """How long the last confirmed stop took, from its call to GetStimulationMode's answer."""
         self._path: str | None = port if isinstance(port, str) else None
+        self._latency_sysfs = latency_sysfs
+        self.latency_timer_ms = (ftdi_latency_timer_ms(port, sysfs_root=latency_sysfs)
+                                 if isinstance(port, str) else None)
+        """The port's FTDI latency timer after setting it (None: the port has none)."""
         self._port: Any = (open_serial(port, sm2.BAUD_RATE, parity_even=True, timeout_s=0.02)
                            if isinstance(port, str) else port)
         self._number = 0
@@ -445,6 +452,8 @@ class RehaStim2Stimulator:
         with self._wire_lock:
             self._port = port
         self.reconnects += 1
+        # a replugged chip starts again at its default (16 ms)
+        self.latency_timer_ms = ftdi_latency_timer_ms(self._path, sysfs_root=self._latency_sysfs)
         log.warning("RehaStim2: %s reopened; waiting for the device's Init", self._path)
         return port
 

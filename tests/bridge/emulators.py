@@ -569,9 +569,10 @@ class EmulatedChair:
     wired to the goniometer's microcontroller).
     """
 
-    def __init__(self, knee: VirtualKnee, rate_hz: float = 250.0) -> None:
+    def __init__(self, knee: VirtualKnee, rate_hz: float = 250.0,
+                 stim_link: str | None = None) -> None:
         self.knee = knee
-        self.stim = RehaStim2Emulator()
+        self.stim = RehaStim2Emulator(link=stim_link)
         self.frozen_deg: float | None = None
         self.pulled = False
         self.last_angle_deg = 0.0

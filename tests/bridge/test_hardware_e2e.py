@@ -5,7 +5,9 @@ real clock.
 
 Shown end to end: a run completes with every frame valid and the device getting the PWs the
 bridge recorded; a frozen angle, a lost backend link, an electrode error of the device, the
-patient's button and SIGTERM each stop the run, and the device stops stimulating. Asserts
+patient's button and SIGTERM each stop the run, and the device stops stimulating; a pulled
+stimulator cable ends the run ``stimulator_lost`` (the device's watchdog ends the pulses), and
+once the cable is back the next run works. Asserts
 behaviour, never wall-clock times.
 """
 
@@ -33,8 +35,10 @@ pytest.importorskip("serial")
 
 
 @pytest.fixture
-def chair() -> Iterator[EmulatedChair]:
-    c = EmulatedChair(VirtualKnee.from_preset("healthy", 3))
+def chair(tmp_path: Path) -> Iterator[EmulatedChair]:
+    # the stimulator behind a by-id style link, which a replugged cable brings back
+    c = EmulatedChair(VirtualKnee.from_preset("healthy", 3),
+                      stim_link=str(tmp_path / "usb-Hasomed_RehaStim2-if00-port0"))
     yield c
     c.close()
 
@@ -94,7 +98,10 @@ def test_controlled_runs_on_emulated_hardware_and_every_stop(
         # also when armed), then the stop command
         recorded_us = {int(pw) if pw >= 20 else 0 for pw in recorded}
         assert set(sent) <= recorded_us | {0}
-        assert max(sent) <= 250 and {u.current_ma for u in chair.stim.updates} == {80}
+        assert max(sent) <= 250
+        # the run's current with every pulse, current 0 with every PW 0 (a pause, the stop)
+        assert {u.current_ma for u in chair.stim.updates if u.pw_us > 0} == {80}
+        assert {u.current_ma for u in chair.stim.updates if u.pw_us == 0} == {0}
         assert chair.stim.frequency_hz == pytest.approx(25.0)
         assert not chair.stim.stimulating() and chair.stim.stops >= 2  # reset, then the end
         assert max(abs(a) for a in backend.samples_t_s(run_id)) > 0  # samples stored
@@ -115,14 +122,32 @@ def test_controlled_runs_on_emulated_hardware_and_every_stop(
         backend.start()
         assert finished(backend, run_id)["stop_cause"] == "link_lost"
 
-        # 4. an electrode comes off: the device stops, the bridge ends the run (bridge_error)
+        # 4. an electrode comes off: the device stops, the bridge ends the run and says why
         run_id = backend.plan_controlled(30.0)
         wait_for_samples(backend, run_id, 400)
         chair.stim.stimulation_error(-2)
-        assert finished(backend, run_id)["stop_cause"] == "bridge_error"
+        assert finished(backend, run_id)["stop_cause"] == "electrode_error"
         assert stops_stimulating(chair)
+        assert chair.stim.watchdog_expired == 0  # so far the bridge stopped it, not the device
 
-        # 5. the patient presses the button wired to the goniometer (the next run works again)
+        # 5. the stimulator's USB cable is pulled mid-run: the run ends stimulator_lost, the
+        # device's watchdog ends the pulses, the bridge stays up
+        run_id = backend.plan_controlled(30.0)
+        wait_for_samples(backend, run_id, 400)
+        pulled_s = time.monotonic()
+        chair.stim.unplug()
+        assert finished(backend, run_id)["stop_cause"] == "stimulator_lost"
+        assert wait_for(lambda: chair.stim.watchdog_expired == 1, 20.0)
+        last = chair.stim.last_pulse_s()
+        assert last is not None and last - pulled_s <= 1.5
+
+        # 6. the cable back at the same path: the next run works
+        chair.stim.replug()
+        run_id = backend.plan_controlled(3.0)
+        assert finished(backend, run_id)["status"] == "completed"
+        assert max(journaled_pw_us(journal, run_id)) > 0
+
+        # 7. the patient presses the button wired to the goniometer (latched: the last run)
         run_id = backend.plan_controlled(30.0)
         wait_for_samples(backend, run_id, 400)
         chair.press_button()
@@ -133,7 +158,7 @@ def test_controlled_runs_on_emulated_hardware_and_every_stop(
             backend.processes.log("bridge")
     assert not chair.stim.stimulating()
     assert chair.stim.violations == []  # every frame of the whole session was valid
-    assert chair.stim.watchdog_expired == 0  # the bridge stopped it, not the device
+    assert chair.stim.watchdog_expired == 1  # only the pulled cable's
 
 
 def test_sigterm_mid_run_stops_the_device_and_the_bridge_exits(

@@ -541,3 +541,43 @@ def test_the_emulator_answers_a_damaged_frame_with_minus_1_and_echoes_an_unknown
         assert [v.split(" ")[0] for v in emulator.violations] == ["bad", "unknown"]
     finally:
         port.close()
+
+
+# -------------------------------------------------------------------- FTDI latency timer
+def fake_sysfs(root: Path, tty: str, value_ms: int) -> Path:
+    """A ``/sys/bus/usb-serial/devices`` tree with one port and its latency timer."""
+    (root / tty).mkdir(parents=True)
+    (root / tty / "latency_timer").write_text(f"{value_ms}\n")
+    return root / tty / "latency_timer"
+
+
+def test_the_latency_timer_is_set_to_1_ms_through_a_by_id_link(tmp_path: Path) -> None:
+    from bridge.devices.serialport import ftdi_latency_timer_ms
+
+    timer = fake_sysfs(tmp_path / "sys", "ttyUSB0", 16)
+    (tmp_path / "dev").mkdir()
+    (tmp_path / "dev" / "ttyUSB0").touch()
+    link = tmp_path / "usb-Hasomed_RehaStim2-if00-port0"
+    link.symlink_to(tmp_path / "dev" / "ttyUSB0")
+    assert ftdi_latency_timer_ms(str(link), sysfs_root=str(tmp_path / "sys")) == 1
+    assert timer.read_text().strip() == "1"
+
+
+def test_a_latency_timer_left_larger_is_warned_about(tmp_path: Path,
+                                                     caplog: pytest.LogCaptureFixture) -> None:
+    from bridge.devices.serialport import ftdi_latency_timer_ms
+
+    fake_sysfs(tmp_path, "ttyUSB1", 16)
+    assert ftdi_latency_timer_ms("/dev/ttyUSB1", sysfs_root=str(tmp_path), set_ms=None) == 16
+    assert "latency timer of /dev/ttyUSB1 is 16 ms" in caplog.text
+    assert ftdi_latency_timer_ms("/dev/ttyACM0", sysfs_root=str(tmp_path)) is None  # none
+
+
+def test_the_adapter_sets_the_latency_timer_when_it_opens_the_port(
+        emulator: RehaStim2Emulator, tmp_path: Path) -> None:
+    timer = fake_sysfs(tmp_path, os.path.basename(emulator.port), 16)
+    stim = RehaStim2Stimulator(emulator.port, latency_sysfs=str(tmp_path))
+    try:
+        assert stim.latency_timer_ms == 1 and timer.read_text().strip() == "1"
+    finally:
+        stim.close()
