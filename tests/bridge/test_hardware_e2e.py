@@ -103,7 +103,7 @@ def test_controlled_runs_on_emulated_hardware_and_every_stop(
         assert {u.current_ma for u in chair.stim.updates if u.pw_us > 0} == {80}
         assert {u.current_ma for u in chair.stim.updates if u.pw_us == 0} == {0}
         assert chair.stim.frequency_hz == pytest.approx(25.0)
-        assert not chair.stim.stimulating() and chair.stim.stops >= 2  # reset, then the end
+        assert not chair.stim.stimulating() and chair.stim.stops == 1  # the end (confirmed)
         assert max(abs(a) for a in backend.samples_t_s(run_id)) > 0  # samples stored
 
         # 2. the goniometer freezes mid-run: angle_frozen, stimulation off
