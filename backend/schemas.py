@@ -608,6 +608,11 @@ class FinishIn(BaseModel):
     n_samples: Annotated[int, NUMBER, Field(ge=0, le=100_000_000)]
     timing: Timing | None = None
     rho_result: RhoResultIn | None = None
+    delivered_frequency_hz: Annotated[float, NUMBER, Field(gt=0, le=1000,
+                                                          allow_inf_nan=False)] | None = None
+    """The frequency the stimulator delivered (the plan's on its period grid: a RehaStim2
+    delivers 33 Hz as 32.8 Hz), kept in the stored report; None when the adapter does not
+    say."""
 
 
 class FinishOut(BaseModel):

@@ -223,6 +223,9 @@ class RunEnd:
     """For external stops: time from the request's arrival to PW 0 (s, real clock)."""
     stall: Stall | None = None
     """For ``deadline_missed`` stops: where the time went while the PW was held."""
+    delivered_frequency_hz: float | None = None
+    """The frequency the stimulator delivered (its ``frequency_hz`` once armed: the plan's on
+    the device's period grid), None when it does not say or was not armed."""
 
     def as_dict(self) -> dict[str, Any]:
         """Everything, for logs and benchmarks."""
@@ -286,6 +289,9 @@ class Runner:
             else:
                 with _gc_paused(self.pause_gc):
                     end = self._loop(plan, program, monitor, sink)
+                delivered = getattr(self.device.stimulator, "frequency_hz", None)
+                if isinstance(delivered, int | float) and math.isfinite(delivered):
+                    end = replace(end, delivered_frequency_hz=float(delivered))
         except BaseException:
             self._stop_stimulator(plan.run_id)
             raise

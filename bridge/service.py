@@ -283,7 +283,10 @@ def finish_report(outcome: RunEnd, n_chunks: int) -> dict[str, Any]:
     timing: dict[str, Any] = dict(outcome.timing.report())
     if outcome.stall is not None:
         timing["stall"] = outcome.stall.report()
-    return {"status": outcome.status, "stop_cause": outcome.stop_cause,
-            "stop_t_s": outcome.stop_t_s, "n_chunks": n_chunks,
-            "n_samples": outcome.n_samples, "timing": timing,
-            "rho_result": outcome.rho_result}
+    report = {"status": outcome.status, "stop_cause": outcome.stop_cause,
+              "stop_t_s": outcome.stop_t_s, "n_chunks": n_chunks,
+              "n_samples": outcome.n_samples, "timing": timing,
+              "rho_result": outcome.rho_result}
+    if outcome.delivered_frequency_hz is not None:
+        report["delivered_frequency_hz"] = outcome.delivered_frequency_hz
+    return report

@@ -457,3 +457,20 @@ def test_every_stop_cause_of_the_bridge_is_accepted_and_explained_to_the_clinici
         assert cause.value in get_args(BackendCause), cause
         what, _ = STOP_CAUSES[cause.value]
         assert (stop_text(cause.value, None) or {}).get("what") == what
+
+
+def test_a_device_cause_and_the_delivered_frequency_are_stored(world: World,
+                                                              db: Session) -> None:
+    rid = claim_and_start(world)["run_id"]
+    dev = world.client("device")
+    dev.put(f"/api/v1/device/runs/{rid}/chunks/0", json=chunk_body(0.0, 10))
+    fin = {"status": "stopped", "stop_cause": "electrode_error", "stop_t_s": 0.05,
+           "n_chunks": 1, "n_samples": 10, "delivered_frequency_hz": 32.787}
+    assert dev.post(f"/api/v1/device/runs/{rid}/finish", json=fin).status_code == 200
+    db.expire_all()
+    run = db.get(Run, rid)
+    assert run is not None and run.stop_cause == "electrode_error"
+    assert run.finish_report["delivered_frequency_hz"] == 32.787
+    bad = {**fin, "delivered_frequency_hz": -1.0}  # named in the 422, nothing changes
+    r = dev.post(f"/api/v1/device/runs/{rid}/finish", json=bad)
+    assert r.status_code == 422 and "delivered_frequency_hz" in r.text

@@ -251,6 +251,28 @@ class ListSink:
         self.pw_us.append(pw_us)
 
 
+def test_the_run_records_the_frequency_the_device_delivers(
+        emulator: RehaStim2Emulator, stim: RehaStim2Stimulator) -> None:
+    from bridge.clock import SimulatedClock
+    from bridge.drivers import Device, LatchingStopButton, SimulatedDevice
+    from bridge.plan import RunPlan
+    from bridge.runner import Runner
+    from bridge.service import finish_report
+    from tests.bridge.rig import OFFLINE, controlled_plan
+
+    assert sm2.delivered_frequency_hz(25.0) == 25.0  # 40 ms is on the 0.5 ms grid
+    clock = SimulatedClock()
+    knee = SimulatedDevice.from_preset("healthy", 3, clock)
+    runner = Runner(Device(stim, knee, LatchingStopButton()), clock, config=OFFLINE,
+                    pause_gc=False)
+    plan = RunPlan.from_json(controlled_plan(duration_s=0.1, frequency_hz=33.0), OFFLINE)
+    outcome = runner.execute(plan, ListSink())
+    # 33 Hz asks for 30.3 ms; the device's grid makes it 30.5 ms
+    assert outcome.delivered_frequency_hz == pytest.approx(1000.0 / 30.5)
+    assert emulator.frequency_hz == pytest.approx(outcome.delivered_frequency_hz)
+    assert finish_report(outcome, 1)["delivered_frequency_hz"] == pytest.approx(32.787, abs=1e-3)
+
+
 def test_a_refused_initialisation_stops_the_run_not_the_bridge(
         emulator: RehaStim2Emulator, stim: RehaStim2Stimulator) -> None:
     from bridge.clock import SimulatedClock
