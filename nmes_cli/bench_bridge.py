@@ -51,7 +51,12 @@ def soak_plan(run_id: int, duration_s: float) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    """Soak the runner; return medians over 60 s runs and the aggregate figures."""
+    """Soak the runner; return medians over 60 s runs and the aggregate figures (with
+    ``--device``: :mod:`nmes_cli.bench_rehastim`)."""
+    if getattr(args, "device", ""):
+        from nmes_cli.bench_rehastim import run as run_device
+
+        return run_device(args)
     from bridge.clock import MonotonicClock
     from bridge.drivers import SimulatedDevice
     from bridge.journal import ChunkBuffer, Journal, JournalWriter

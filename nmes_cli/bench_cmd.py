@@ -40,6 +40,13 @@ TARGET_HELP: dict[str, str] = {
 }
 TARGET_OPTIONS: dict[str, list[tuple[str, dict[str, Any]]]] = {
     # options of one target only (the common ones are on every target)
+    "bridge": [
+        ("--device", {"default": "", "metavar": "DEVICE",
+                      "help": "rehastim2-emulated: controlled runs through the RehaStim2 "
+                              "adapter on the emulated device (a source checkout): PW updates "
+                              "delivered per second and the controller-to-pulse delay "
+                              "(--duration-s per run, default 20 s; --repeats runs)"}),
+    ],
     "bayes": [
         ("--platform", {"action": "store_true",
                         "help": "also time the worker's proposal step on a seeded database "
