@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import bisect
 import importlib
+import itertools
 import statistics
 import sys
 import time
@@ -162,9 +163,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "status": 1.0 if outcome.status == "completed" else 0.0,
             "ticks": float(len(commands)),
             "controller_changes_per_s": sum(
-                device_pw_us(a[1]) != device_pw_us(b[1]) for a, b in zip(commands, commands[1:],
-                                                                        strict=False))
-            / (last - first),
+                device_pw_us(a[1]) != device_pw_us(b[1])
+                for a, b in itertools.pairwise(commands)) / (last - first),
             "updates_per_s": len(updates) / (last - first),
             "ticks_reaching_the_device_percent": 100.0 * reached / len(commands),
             "controller_to_pulse_ms_p50": 1e3 * _percentile(delays, 50),

@@ -604,3 +604,14 @@ def test_the_adapter_sets_the_latency_timer_when_it_opens_the_port(
         assert stim.latency_timer_ms == 1 and timer.read_text().strip() == "1"
     finally:
         stim.close()
+
+
+def test_the_benchs_controller_to_pulse_delay_follows_each_tick_to_its_first_pulse() -> None:
+    from nmes_cli.bench_rehastim import controller_to_pulse_s
+    from tests.bridge.emulators import Update
+
+    commands = [(0.000, 100.0), (0.005, 110.0), (0.010, 120.0)]
+    # the device executed tick 0's PW, then tick 2's (tick 1's was coalesced away)
+    updates = [Update(0.020, 100, 80), Update(0.050, 120, 80)]
+    delays, reached = controller_to_pulse_s(commands, updates, [0.0, 0.04, 0.08])
+    assert delays == pytest.approx([0.04, 0.075, 0.07]) and reached == 2
