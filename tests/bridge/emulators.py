@@ -6,14 +6,14 @@ pty; the adapter opens the slave end (``emulator.port``) with pyserial as it wou
 (it does not use :mod:`bridge.devices.sciencemode2`, so a mistake there is not mirrored here):
 every frame is checked (start and stop byte, stuffing, length, CRC-8, packet number in
 sequence, known command, parameter ranges, mode) and each violation is kept in
-:attr:`violations`; the device answers as the RehaStim2 does (Init until InitAck, its version
-byte, each command executed in order after a response time of 10-100 ms and acknowledged with
-its packet number and a result code, -1 for a damaged frame, UnknownCommand echoing the
-command byte, StimulationError on its own, the 1.2 s watchdog that stops stimulation, resets the modes and
-asks for Init again when the PC falls silent). It records every pulse it delivers, so tests
-assert on the device's side. Faults a test injects: lost frames and lost acknowledgements
-(one or all, per command), refused commands, stimulation errors, a pulled and replugged cable
-behind a by-id style link.
+:attr:`violations`; the device answers as the RehaStim2 does: Init until InitAck, with its
+version byte; each command executed in order after a response time of 10-100 ms and
+acknowledged with its packet number and a result code; -1 for a damaged frame; UnknownCommand
+echoing the command byte; StimulationError on its own; the 1.2 s watchdog that stops
+stimulation, resets the modes and asks for Init again when the PC falls silent. It records
+every pulse it delivers, so tests assert on the device's side. Faults a test injects: lost
+frames and lost acknowledgements (one or all, per command), refused commands, stimulation
+errors, a pulled and replugged cable behind a by-id style link.
 
 :class:`GoniometerEmulator` streams ``$KNEE`` lines (docs/hardware.md) from a function of
 time, e.g. the virtual knee.
