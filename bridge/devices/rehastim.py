@@ -458,6 +458,14 @@ class RehaStim2Stimulator:
         return port
 
     def _read_loop(self) -> None:
+        try:
+            self._read_frames()
+        except Exception as exc:  # a bug must not end the reader silently
+            log.exception("RehaStim2 reader thread failed")
+            self._fail(f"the RehaStim2 reader failed: {exc}", StopCause.STIMULATOR_LOST)
+            self._drop_port()  # silent: the device's watchdog ends stimulation
+
+    def _read_frames(self) -> None:
         reader = sm2.FrameReader()
         while not self._closing.is_set():
             port = self._port
@@ -549,6 +557,14 @@ class RehaStim2Stimulator:
 
     # ---------------------------------------------------------------------------- writer
     def _write_loop(self) -> None:
+        try:
+            self._write_updates()
+        except Exception as exc:  # a bug must not end the writer silently
+            log.exception("RehaStim2 writer thread failed")
+            self._fail(f"the RehaStim2 writer failed: {exc}", StopCause.STIMULATOR_LOST)
+            self._drop_port()  # silent: the device's watchdog ends stimulation
+
+    def _write_updates(self) -> None:
         inflight: tuple[int, int, float] | None = None  # number, pw, sent
         while not self._closing.is_set():
             with self._state:
