@@ -487,7 +487,7 @@ def test_an_electrode_error_ends_the_pulses_and_names_its_cause(
 
 @pytest.mark.slow
 def test_a_pulled_cable_ends_the_run_and_the_next_run_works_once_it_is_back(
-        tmp_path: Path) -> None:
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     emulator = RehaStim2Emulator(link=str(tmp_path / "usb-Hasomed_RehaStim2-if00"))
     stim = RehaStim2Stimulator(emulator.port)
     try:
@@ -511,10 +511,45 @@ def test_a_pulled_cable_ends_the_run_and_the_next_run_works_once_it_is_back(
         stimulate(emulator, stim)
         stim.stop()
         assert stim.reconnects == 1
+        assert "RehaStim2 lost (read failed" in caplog.text  # never silent
+        assert "connected again" in caplog.text
     finally:
         stim.close()
         emulator.close()
     assert emulator.violations == []
+
+
+@pytest.mark.slow
+def test_a_pending_error_stops_the_watchdog_so_the_device_stops_by_itself(
+        emulator: RehaStim2Emulator, stim: RehaStim2Stimulator) -> None:
+    stimulate(emulator, stim, 150.0)
+    emulator.refuse[START_CLM] = -8  # busy
+    stim.set_pw_us(250.0)
+    assert wait_for(lambda: stim.error is not None)
+    assert wait_for(lambda: emulator.pw_us == 0)  # the adapter's own PW 0 with the error
+    # the runner would stop now; were it hung, the adapter no longer keeps the device alive:
+    # no watchdog, so the device resets itself
+    assert wait_for(lambda: emulator.watchdog_expired == 1, 2 * emulator.watchdog_s + 1.0)
+    assert not emulator.stimulating()
+
+
+def test_a_failing_port_handed_over_open_ends_the_adapter_with_a_clear_log_line(
+        emulator: RehaStim2Emulator, caplog: pytest.LogCaptureFixture) -> None:
+    import serial
+
+    port = serial.Serial(emulator.port, sm2.BAUD_RATE, parity=serial.PARITY_EVEN,
+                         timeout=0.02)
+    stim = RehaStim2Stimulator(port)
+    try:
+        stimulate(emulator, stim)
+        emulator.unplug()
+        assert wait_for(lambda: stim.error is not None)
+        assert "out of use until the bridge restarts" in caplog.text
+        with pytest.raises(StimulatorError) as stopped:
+            stim.stop()
+        assert stopped.value.stop_cause == "stimulator_lost"
+    finally:
+        stim.close()
 
 
 def test_an_init_of_another_protocol_version_is_not_answered() -> None:
