@@ -15,7 +15,12 @@ runner's record of what the controller commanded (its ``on_sample`` hook, at eac
   pulse that carries that command's PW or a newer one's (the adapter's coalescing, the
   device's response time and the wait for the next pulse on the period's grid, all in);
 - ``ticks_reaching_the_device_percent``: ticks whose own PW value was executed by the device
-  (the others were coalesced: a newer value went instead).
+  (the others were coalesced: a newer value went instead);
+- ``stop_<case>_last_pulse_ms`` and ``stop_<case>_confirmed_ms``: one stop per run and case
+  while stimulating at 200 us, from the call of ``stop()`` to the last pulse with PW > 0 the
+  device delivered (<= 0: none after the call) and to its confirmation (None: the adapter
+  fell silent), for the stop acknowledged (``acked``), the PW 0 and the first stop lost
+  (``one_lost``), every PW 0 and stop lost (``all_lost``: the device's watchdog ends it).
 
 Wall-clock figures on a shared machine: noisy, compare medians.
 """
@@ -26,6 +31,7 @@ import argparse
 import bisect
 import importlib
 import itertools
+import math
 import statistics
 import sys
 import time
@@ -34,6 +40,7 @@ from typing import Any
 
 DEVICES = ("rehastim2-emulated",)
 DEFAULT_RUN_S = 20.0
+STOP_CASES = ("acked", "one_lost", "all_lost")
 
 
 def _emulators() -> Any:
@@ -172,13 +179,56 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "controller_to_pulse_ms_p99": 1e3 * _percentile(delays, 99),
             "controller_to_pulse_ms_max": 1e3 * max(delays),
         })
+    for repeat, row in enumerate(per_run):
+        for case in STOP_CASES:
+            last_s, confirmed_s = measure_stop(emulators, case, seed=100 + repeat)
+            row[f"stop_{case}_last_pulse_ms"] = 1e3 * last_s
+            row[f"stop_{case}_confirmed_ms"] = (float("nan") if confirmed_s is None
+                                                else 1e3 * confirmed_s)
     result: dict[str, Any] = {"device": args.device, "run_s": run_s, "runs": repeats,
                               "runs_completed": int(sum(r["status"] for r in per_run)),
                               "frequency_hz": 25.0}
     for key in per_run[0]:
         if key != "status":
-            result[key] = round(statistics.median(r[key] for r in per_run), 2)
+            values = [r[key] for r in per_run if not math.isnan(r[key])]
+            result[key] = round(statistics.median(values), 2) if values else None
     return result
+
+
+def measure_stop(emulators: Any, case: str, *, seed: int) -> tuple[float, float | None]:
+    """One stop while stimulating: (from the call to the last pulse with PW > 0, to its
+    confirmation or None), in s, on the device's record."""
+    from bridge.devices.rehastim import RehaStim2Stimulator, StimulatorError
+
+    lost = {"acked": {}, "one_lost": {emulators.START_CLM: emulators.LOSE_ALL,
+                                      emulators.STOP_CLM: 1},
+            "all_lost": {emulators.START_CLM: emulators.LOSE_ALL,
+                         emulators.STOP_CLM: emulators.LOSE_ALL}}[case]
+    emulator = emulators.RehaStim2Emulator(seed=seed)
+    stim = RehaStim2Stimulator(emulator.port)
+    try:
+        stim.set_pw_us(0.0)
+        stim.set_current_ma(80.0)
+        stim.set_frequency_hz(25.0)
+        stim.set_pw_us(200.0)
+        deadline = time.monotonic() + 5.0
+        while emulator.last_pulse_s() is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        time.sleep(0.2)
+        emulator.lose_frames.update(lost)
+        called = time.monotonic()
+        try:
+            stim.stop()
+            confirmed: float | None = time.monotonic() - called
+        except StimulatorError:
+            confirmed = None
+            while emulator.watchdog_expired == 0 and time.monotonic() < called + 5.0:
+                time.sleep(0.01)
+        last = emulator.last_pulse_s()
+        return (last - called if last is not None else float("nan")), confirmed
+    finally:
+        stim.close()
+        emulator.close()
 
 
 def _pulse_slots(emulator: Any, slots: list[float], first: float) -> list[float]:
