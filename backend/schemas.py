@@ -632,8 +632,8 @@ class RhoResultIn(BaseModel):
 
 StopCause = Literal["patient_button", "browser_stop", "angle_missing", "angle_frozen",
                     "angle_out_of_range", "deadline_missed", "link_lost", "tracking_lost",
-                    "duration_limit", "bridge_error", "bridge_restart", "bridge_shutdown",
-                    "plan_refused"]
+                    "duration_limit", "bridge_error", "electrode_error", "stimulator_lost",
+                    "stop_unconfirmed", "bridge_restart", "bridge_shutdown", "plan_refused"]
 
 
 class FinishIn(BaseModel):
@@ -646,6 +646,11 @@ class FinishIn(BaseModel):
     n_samples: Annotated[int, NUMBER, Field(ge=0, le=100_000_000)]
     timing: Timing | None = None
     rho_result: RhoResultIn | None = None
+    delivered_frequency_hz: Annotated[float, NUMBER, Field(gt=0, le=1000,
+                                                          allow_inf_nan=False)] | None = None
+    """The frequency the stimulator delivered (the plan's on its period grid: a RehaStim2
+    delivers 33 Hz as 32.8 Hz), kept in the stored report; None when the adapter does not
+    say."""
 
 
 class FinishOut(BaseModel):
