@@ -97,7 +97,9 @@ async def _too_large(send: Send, limit: int) -> None:
 
 def _domain_error(_: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, DomainError)
-    return JSONResponse({"detail": exc.detail, **exc.extra}, status_code=exc.status_code)
+    retry = exc.extra.get("retry_after_s")
+    return JSONResponse({"detail": exc.detail, **exc.extra}, status_code=exc.status_code,
+                        headers=None if retry is None else {"Retry-After": str(retry)})
 
 
 def _integrity_error(_: Request, exc: Exception) -> JSONResponse:

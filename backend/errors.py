@@ -48,9 +48,15 @@ class ForbiddenError(DomainError):
 
 
 class ThrottledError(DomainError):
-    """Too many attempts."""
+    """Too many attempts (``retry_after_s`` in ``extra`` becomes the ``Retry-After``)."""
 
     status_code = 429
+
+
+class BusyError(DomainError):
+    """Not now, nothing changed: retry after ``retry_after_s`` (in ``extra``) seconds."""
+
+    status_code = 503
 
 
 def validation_errors(errors: Sequence[Any]) -> list[dict[str, Any]]:

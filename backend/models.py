@@ -122,12 +122,28 @@ class WebSession(Base):
 
 
 class LoginThrottle(Base):
-    """A fixed-window counter of login attempts (``pair:``, ``addr:`` or ``user:`` key)."""
+    """A fixed-window counter of failed password checks (``pair:``, ``addr:`` or ``user:``
+    key); the row is also what concurrent logins of the key lock (see
+    :mod:`backend.services.throttle`)."""
 
     __tablename__ = "login_throttle"
     key: Mapped[str] = mapped_column(String(200), primary_key=True)
     attempts: Mapped[int] = mapped_column()
+    """Failed password checks in the window (an attempt in flight is not one)."""
     window_start: Mapped[dt.datetime] = mapped_column(index=True)
+
+
+class LoginCheck(Base):
+    """A password check in flight, with the three counter keys it was admitted under; deleted
+    when the check ends (a row older than ``throttle.CHECK_STALE_S`` was left by a killed
+    process and no longer counts)."""
+
+    __tablename__ = "login_checks"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    pair_key: Mapped[str] = mapped_column(String(200))
+    addr_key: Mapped[str] = mapped_column(String(200))
+    user_key: Mapped[str] = mapped_column(String(200))
+    started_at: Mapped[dt.datetime] = mapped_column(index=True)
 
 
 class Device(Base):

@@ -204,8 +204,12 @@ class Bridge:
         if resp.status == 204 or self.stopped.is_set():
             return None
         if not resp.ok or not isinstance(resp.body, dict):
-            log.error("claim failed: %s", resp.detail())
-            self.stopped.wait(1.0)
+            if resp.retryable:  # a busy or restarting backend: expected, retried as told
+                log.warning("claim not served, retrying: %s", resp.detail())
+                self.stopped.wait(min(resp.retry_after_s or 1.0, 5.0))
+            else:
+                log.error("claim failed: %s", resp.detail())
+                self.stopped.wait(1.0)
             return None
         plan_json: dict[str, Any] = resp.body
         run_id = int(plan_json.get("run_id", -1))

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import datetime as dt
+import math
+import random
 import secrets
+import time
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -14,6 +17,7 @@ from sqlalchemy.orm import Session
 from backend.auth import DEVICE_TOKEN_PREFIX, new_token, token_digest
 from backend.db import get_or_404
 from backend.errors import (
+    BusyError,
     ConflictError,
     InvalidError,
     ThrottledError,
@@ -140,34 +144,68 @@ class LoginResult:
     expires_at: dt.datetime
 
 
+CHECK_WAIT_S = 10.0
+"""How long a login waits for the password checks in flight that take the room left under a
+throttle limit (s); then 503 + Retry-After (nothing counted). A check takes well under 1 s."""
+_CHECK_POLL_S = 0.1
+
+
+def _throttled(refusal: throttle.Refusal, username: str, ip: str,
+               window_s: int) -> ThrottledError:
+    about = {"pair": f"for {username!r} from this address ({ip})",
+             "address": f"from this address ({ip}) over all usernames",
+             "user": f"for {username!r} over all addresses"}[refusal.kind]
+    minutes = max(1, math.ceil(refusal.retry_after_s / 60))
+    exc = ThrottledError(
+        f"too many failed logins {about}: {refusal.failures} failed password checks within "
+        f"{max(1, window_s // 60)} min (the limit is {refusal.limit}); this attempt was not "
+        f"checked, try again in {minutes} min",
+        retry_after_s=refusal.retry_after_s, failures=refusal.failures, limit=refusal.limit)
+    exc.reason = f"{refusal.kind} limit"  # type: ignore[attr-defined]
+    return exc
+
+
 def login(
     db: Session, *, username: str, password: str, ip: str, max_age_s: int,
     limits: throttle.Limits | None = None,
 ) -> LoginResult:
     """Check the password and open a session; 429 when a throttle counter is full.
 
-    The attempt is counted (atomically, in its own transaction) before the password is
-    checked, per username and address, per address and per username (:mod:`.throttle`).
-    Failures raise :class:`UnauthenticatedError` with a ``reason`` attribute for the audit
-    (``unknown user``, ``wrong password``, ``inactive``); the message never tells them apart.
+    The check is admitted first (:func:`.throttle.begin_check`: failed checks plus checks in
+    flight under each limit, per username and address, per address and per username); an
+    attempt that finds the room taken by checks in flight waits for them up to
+    :data:`CHECK_WAIT_S` (then 503). Only a wrong password, an unknown username or an
+    inactive user counts as a failure. Failures raise :class:`UnauthenticatedError` with a
+    ``reason`` attribute for the audit (``unknown user``, ``wrong password``, ``inactive``);
+    the message never tells them apart.
     """
     limits = limits or throttle.Limits()
-    refused = throttle.reserve(db.get_bind(), username=username, ip=ip, limits=limits)
-    if refused is not None:
-        minutes = max(limits.window_s // 60, 1)
-        about = {"pair": f"for {username!r} from this address", "address": "from this address",
-                 "user": f"for {username!r}"}[refused]
-        exc = ThrottledError(f"too many failed logins {about}; try again in {minutes} min")
-        exc.reason = f"{refused} limit"  # type: ignore[attr-defined]
+    engine = db.get_bind()
+    deadline = time.monotonic() + CHECK_WAIT_S
+    while True:
+        admitted = throttle.begin_check(engine, username=username, ip=ip, limits=limits)
+        if isinstance(admitted, throttle.Refusal):
+            raise _throttled(admitted, username, ip, limits.window_s)
+        if admitted is not None:
+            break
+        if time.monotonic() >= deadline:
+            raise BusyError(f"other logins for {username!r} or from this address are being "
+                            f"checked: nothing was checked, retry after 1 s", retry_after_s=1)
+        time.sleep(_CHECK_POLL_S * random.uniform(0.5, 1.5))  # jitter: waiters do not poll in step
+    failed = True
+    try:
+        user = db.scalar(select(User).where(User.username == username))
+        ok = password_hasher().verify(password, user.password_hash if user else _dummy_hash())
+        failed = user is None or not ok or not user.is_active
+    finally:  # an error mid-check counts as a failure: it must not be a free check
+        throttle.end_check(engine, admitted, username=username, ip=ip, failed=failed,
+                           limits=limits)
+    if failed:
+        exc = UnauthenticatedError("wrong username or password")
+        exc.reason = ("unknown user" if user is None else  # type: ignore[attr-defined]
+                      "wrong password" if not ok else "inactive")
         raise exc
-    user = db.scalar(select(User).where(User.username == username))
-    ok = password_hasher().verify(password, user.password_hash if user else _dummy_hash())
-    if user is None or not ok or not user.is_active:
-        failed = UnauthenticatedError("wrong username or password")
-        failed.reason = ("unknown user" if user is None else  # type: ignore[attr-defined]
-                         "wrong password" if not ok else "inactive")
-        raise failed
-    throttle.succeeded(db, username=username, ip=ip)
+    assert user is not None
     return open_session(db, user=user, ip=ip, max_age_s=max_age_s)
 
 

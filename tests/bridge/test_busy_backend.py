@@ -1,8 +1,10 @@
-"""The bridge's uploader against a real backend that sheds load (503 + Retry-After): it waits
-as told, retries, and delivers every journaled sample once (uvicorn subprocess, SQLite)."""
+"""The bridge against a real backend that sheds load (503 + Retry-After): the uploader waits as
+told, retries, and delivers every journaled sample once; a shed claim is a warning, not an
+error (uvicorn subprocess, SQLite)."""
 
 from __future__ import annotations
 
+import logging
 import threading
 from pathlib import Path
 
@@ -11,7 +13,10 @@ import numpy as np
 import pytest
 
 from bridge.client import BackendClient, retry_after_s
+from bridge.clock import MonotonicClock
+from bridge.drivers import SimulatedDevice
 from bridge.journal import Journal
+from bridge.service import Bridge, BridgeConfig
 from bridge.uploader import Uploader
 from tests.api.test_load_shedding import (
     bridge_chunk,
@@ -75,4 +80,33 @@ def test_uploader_waits_out_a_busy_server_and_loses_no_sample(tmp_path: Path) ->
         uploader.stop()
         client.close()
         journal.close()
+        backend.close()
+
+
+@pytest.mark.slow  # a uvicorn server
+def test_a_busy_backend_refusing_a_claim_is_a_warning_not_an_error(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    backend = LiveBackend(tmp_path, extra_env={"NMES_MAX_REQUESTS": "1",
+                                               "NMES_REQUEST_QUEUE_S": "0"})
+    backend.start()
+    clock = MonotonicClock()
+    bridge = Bridge(BridgeConfig(backend_url=backend.url, token=backend.token,
+                                 journal_path=tmp_path / "journal.sqlite3"),
+                    SimulatedDevice.from_preset("healthy", 3, clock).device(), clock=clock)
+    try:
+        with device_client(backend) as device:
+            rid = start_run(backend, device)
+            with run_locked(backend.db_url, rid):
+                holder = threading.Thread(target=lambda: device.get(f"/runs/{rid}"))
+                holder.start()  # holds the server's one slot
+                wait_until_busy(backend)
+                with caplog.at_level(logging.INFO, logger="bridge.service"):
+                    assert bridge.claim_and_run(0.5) is None
+            holder.join(60)
+        claims = [r for r in caplog.records if "claim" in r.getMessage()]
+        assert claims and all(r.levelno == logging.WARNING for r in claims)
+        assert "503" in claims[0].getMessage()
+        assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
+    finally:
+        bridge.close()
         backend.close()
