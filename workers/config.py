@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from backend.settings import Settings
 
@@ -26,10 +26,14 @@ class WorkerSettings(Settings):
     """
 
     celery_result_backend: str | None = Field(default=None, alias="CELERY_RESULT_BACKEND")
-    job_lease_s: float = Field(default=60.0, gt=0, alias="NMES_JOB_LEASE_S")
-    """A running job whose heartbeat is older than this is taken to have lost its worker."""
-    sweep_interval_s: float = Field(default=15.0, gt=0, alias="NMES_SWEEP_INTERVAL_S")
-    """How often each worker looks for jobs whose worker died (and lost messages)."""
+    job_lease_s: float = Field(default=10.0, gt=0, alias="NMES_JOB_LEASE_S")
+    """A running job whose heartbeat is older than this is taken to have lost its worker. The
+    attempt's heartbeat renews it every quarter lease (2.5 s), so a live worker misses three
+    beats before it loses its job; a killed worker's job is taken over within a lease and a
+    sweep (<= 12 s with the defaults, docs/workers.md)."""
+    sweep_interval_s: float = Field(default=2.0, gt=0, alias="NMES_SWEEP_INTERVAL_S")
+    """How often each worker looks for jobs whose worker died (and lost messages): one
+    indexed query of the running jobs, cheap enough to run this often."""
     requeue_after_s: float = Field(default=900.0, gt=0, alias="NMES_REQUEUE_AFTER_S")
     """A queued job untouched this long is sent again (its message may have been lost)."""
     job_time_limit_s: float = Field(default=3600.0, gt=0, alias="NMES_JOB_TIME_LIMIT_S")
@@ -39,6 +43,17 @@ class WorkerSettings(Settings):
     """Celery retries of a task after a transient database or broker error."""
     progress_interval_s: float = Field(default=0.5, gt=0, alias="NMES_PROGRESS_INTERVAL_S")
     """Progress is written to the job row at most this often (and the cancel flag read)."""
+
+    @model_validator(mode="after")
+    def _check_lease(self) -> WorkerSettings:
+        # the heartbeat thread wakes every progress interval and renews the lease when a
+        # quarter of it has passed: it cannot renew more often than it wakes
+        if self.progress_interval_s * 4 > self.job_lease_s:
+            raise ValueError(
+                f"NMES_PROGRESS_INTERVAL_S={self.progress_interval_s:g} is too long for "
+                f"NMES_JOB_LEASE_S={self.job_lease_s:g}: the heartbeat must be able to renew "
+                "the lease at least 4 times per lease (use at most a quarter of the lease)")
+        return self
 
     @property
     def visibility_timeout_s(self) -> float:

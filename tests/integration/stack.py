@@ -2,10 +2,11 @@
 
 Two stacks: ``embedded`` (SQLite file + Celery's filesystem broker, the default with nothing
 configured) and ``pg_redis`` (PostgreSQL from ``NMES_TEST_DATABASE_URL`` + Redis db 7 on
-127.0.0.1, or ``NMES_TEST_REDIS_URL``, marked ``postgres``). Each test gets a fresh database at
-``alembic upgrade head``, a queue name of its own (so tests on the shared Redis db never see
-each other's messages), and workers started as subprocesses (``nmes worker --pool solo``)
-that are stopped at the end.
+127.0.0.1, or ``NMES_TEST_REDIS_URL``, marked ``postgres``); ``pg_rabbitmq`` (RabbitMQ from
+``NMES_TEST_RABBITMQ_URL`` instead of Redis) for the tests that name it. Each test gets a
+fresh database at ``alembic upgrade head``, a queue name of its own (so tests on the shared
+Redis db never see each other's messages), and workers started as subprocesses (``nmes worker
+--pool solo``) that are stopped at the end.
 Models are trained with a small identification configuration to keep the tier quick; the
 production path uses ``"default"``. The fixtures ``stack`` and ``embedded`` (the folder's
 ``conftest``) build them with :func:`make_stack`; tests import :class:`Stack` and the helpers
@@ -40,6 +41,9 @@ from workers.embedded import start_worker, stop_worker
 
 REDIS_TEST_URL = os.environ.get("NMES_TEST_REDIS_URL", "redis://127.0.0.1:6379/7")
 """The Redis of the ``pg_redis`` stack (db 7 unless ``NMES_TEST_REDIS_URL`` says otherwise)."""
+RABBITMQ_TEST_URL = os.environ.get("NMES_TEST_RABBITMQ_URL",
+                                   "amqp://guest:guest@127.0.0.1:5672//")
+"""The RabbitMQ of the ``pg_rabbitmq`` stack (used by the tests that name it)."""
 FINAL = ("succeeded", "failed", "cancelled")
 FAST_CONFIG = {"name": "test-fast", "hidden_units": 8, "max_epochs": 5, "lbfgs_iter": 10}
 """A small one-step network: trains in seconds; enough to exercise the path."""
@@ -99,6 +103,13 @@ class Stack:
             time.sleep(0.2)
 
 
+def _rabbitmq_cleanup(queue: str) -> None:
+    import kombu
+
+    with kombu.Connection(RABBITMQ_TEST_URL) as conn:
+        conn.default_channel.queue_delete(queue)  # only this test's queue
+
+
 def _redis_cleanup(queue: str) -> None:
     import redis
 
@@ -141,7 +152,8 @@ def make_stack(name: str, tmp: Path, worker_id: str, extra_env: dict[str, str] |
         broker: dict[str, str] = {}
     else:
         url = create_pg_database(base_pg, pg_name)
-        broker = {"CELERY_BROKER_URL": REDIS_TEST_URL}
+        broker = {"CELERY_BROKER_URL": RABBITMQ_TEST_URL if name == "pg_rabbitmq"
+                  else REDIS_TEST_URL}
     env = {"DATABASE_URL": url, "NMES_DATA_DIR": str(tmp / "data"), "NMES_QUEUE": queue,
            "NMES_JOB_LEASE_S": "4", "NMES_SWEEP_INTERVAL_S": "1",
            "NMES_PROGRESS_INTERVAL_S": "0.2", "NMES_TRAINING_CONFIG": json.dumps(FAST_CONFIG),
@@ -175,6 +187,9 @@ def make_stack(name: str, tmp: Path, worker_id: str, extra_env: dict[str, str] |
         worker_app.configure(WorkerSettings(NMES_DATA_DIR=tmp / "data-after"))
         if name == "pg_redis":
             _redis_cleanup(queue)
+        if name == "pg_rabbitmq":
+            _rabbitmq_cleanup(queue)
+        if name != "embedded":
             drop_pg_database(base_pg, pg_name)
 
 

@@ -3,6 +3,10 @@ killed during training, a cancelled tuning, duplicated tasks."""
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
 import pytest
 from sqlalchemy import select
 
@@ -12,8 +16,9 @@ from backend.services import evidence, flows, jobs, modeling, sessions
 from nmes.plant import VirtualKnee
 from nmes.trust import best_safe_run, stored_evidence, stored_runs_box, tuning_box
 from tests.integration import seeding
-from tests.integration.stack import Stack, count
+from tests.integration.stack import Stack, count, make_stack
 from workers import steps
+from workers.config import WorkerSettings
 
 pytestmark = pytest.mark.slow
 
@@ -180,6 +185,59 @@ def test_worker_killed_during_training_the_job_completes_once(stack: Stack) -> N
     assert any(phase == "queued again" for _, phase in seen)
     assert states.index("running") < states.index("succeeded")
     assert done.progress["attempt"] == 2
+
+
+@pytest.fixture(params=[pytest.param("embedded", id="embedded"),
+                        pytest.param("pg_redis", id="pg_redis", marks=pytest.mark.postgres),
+                        pytest.param("pg_rabbitmq", id="pg_rabbitmq",
+                                     marks=pytest.mark.postgres)])
+def default_lease_stack(request: pytest.FixtureRequest, tmp_path: Path,
+                        worker_id: str) -> Iterator[Stack]:
+    """Each stack with the workers' default lease and sweep (the other tests shorten them)."""
+    fields = WorkerSettings.model_fields
+    yield from make_stack(request.param, tmp_path, worker_id, extra_env={
+        "NMES_JOB_LEASE_S": str(fields["job_lease_s"].default),
+        "NMES_SWEEP_INTERVAL_S": str(fields["sweep_interval_s"].default)})
+
+
+def _wait_ready(stack: Stack, name: str, timeout_s: float = 120.0) -> None:
+    log = stack.tmp / f"worker-{name}.log"
+    deadline = time.monotonic() + timeout_s
+    while not (log.exists() and " ready." in log.read_text(errors="replace")):
+        assert time.monotonic() < deadline, f"worker {name} not ready\n{stack.logs()}"
+        time.sleep(0.2)
+
+
+def test_a_killed_workers_job_is_taken_over_by_a_running_worker(
+        default_lease_stack: Stack, record_property: Callable[[str, object], None]) -> None:
+    stack = default_lease_stack
+    patient_id, _ = _patient_with_one_session(stack)
+    # trains long enough to be killed mid-job (two workers, both ready, before it is queued)
+    slow = {**seeding_config(), "hidden_units": 250, "max_epochs": 200}
+    workers = {name: stack.start_worker(name) for name in ("a", "b")}
+    for name in workers:
+        _wait_ready(stack, name)
+    with stack.factory() as db:
+        patient = db.get(Patient, patient_id)
+        assert patient is not None
+        job_id = jobs.enqueue(db, kind="train_model", patient=patient, requested_by_id=None,
+                              params={"config": slow}).id
+        db.commit()
+    running = stack.wait(job_id, until=lambda j: (j.progress.get("epoch") or 0) >= 2)
+    # the token is host:pid:random; the other worker is idle
+    first = next(p for p in workers.values() if f":{p.pid}:" in str(running.worker))
+    killed_at = time.monotonic()
+    stack.kill(first)
+    taken = stack.wait(job_id, timeout_s=180, until=lambda j: j.state == "running"
+                       and j.worker not in (None, running.worker))
+    takeover_s = time.monotonic() - killed_at
+    done = stack.wait(job_id)
+    record_property("takeover_s", round(takeover_s, 1))
+    print(f"\n{stack.name}: job {job_id} taken over {takeover_s:.1f} s after SIGKILL")
+    assert done.state == "succeeded", (done.error, stack.logs())
+    assert taken.attempts == done.attempts == 2 and done.worker == taken.worker
+    assert count(stack.factory, select(ModelVersion.id).where(
+        ModelVersion.patient_id == patient_id)) == 1
 
 
 def seeding_config() -> dict[str, object]:
