@@ -3,8 +3,12 @@
 Every request except static files and ``/healthz`` takes one of ``NMES_MAX_REQUESTS`` slots
 of its process before it runs (a pure ASGI middleware, :class:`LoadShedding`). A request that
 finds none free waits in line (first come, first served) up to ``NMES_REQUEST_QUEUE_S``; then,
-or at once when the line is as long as the slots, it is answered ``503`` with ``Retry-After``
-and nothing is changed: the device API's calls are idempotent and the bridge retries a 503.
+or at once when the line is ``NMES_REQUEST_LINE`` long, it is answered ``503`` with
+``Retry-After`` and nothing is changed: the device API's calls are idempotent and the bridge
+retries a 503. A chair's heartbeat and commands long poll (:func:`is_liveness`) go to the head
+of the line: when a process suddenly carries another one's chairs (that one died), their
+uploads wait, journaled, while the chairs keep the contact their 3 s link rule asks for and a
+stop still reaches them.
 A slot is given back when the answer starts (a live stream gives it back when its first
 bytes go out) or when a long poll starts to wait (:func:`release_slot`): a waiting poll holds
 neither a slot nor a database connection. The long polls' database reads while they wait
@@ -71,15 +75,22 @@ class Admission:
         """Requests in line now."""
         return sum(not f.done() for f in self._line)
 
-    async def acquire(self) -> bool:
-        """Take a slot (True), or give up (False) after ``queue_s`` or on a full line."""
-        if self.in_flight < self.max_requests and not self.waiting:
+    async def acquire(self, first: bool = False) -> bool:
+        """Take a slot (True), or give up (False) after ``queue_s`` or on a full line.
+
+        ``first``: a liveness request (:func:`is_liveness`) goes to the head of the line,
+        full or not: it is small, and what a chair's safety rules wait for.
+        """
+        if self.in_flight < self.max_requests and (first or not self.waiting):
             self.in_flight += 1
             return True
-        if self.queue_s <= 0 or self.waiting >= self.max_line:
+        if self.queue_s <= 0 or (self.waiting >= self.max_line and not first):
             return False
         slot: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-        self._line.append(slot)
+        if first:
+            self._line.appendleft(slot)
+        else:
+            self._line.append(slot)
         try:
             await asyncio.wait({slot}, timeout=self.queue_s)
         except asyncio.CancelledError:
@@ -106,6 +117,19 @@ class Admission:
                 slot.set_result(None)
                 return
         self.in_flight -= 1
+
+
+LIVENESS_PATHS = ("/api/v1/device/heartbeat",)
+LIVENESS_SUFFIX = "/commands"
+"""A device's heartbeat and its commands long poll (``/api/v1/device/runs/{id}/commands``)."""
+
+
+def is_liveness(path: str) -> bool:
+    """Whether ``path`` is one a chair's link rule and stop path need answered first: its
+    heartbeat and its commands long poll (a stop reaches the chair through it). They go to
+    the head of the line; chunk uploads, journaled on the chair, wait their turn."""
+    return path in LIVENESS_PATHS or (path.startswith("/api/v1/device/runs/")
+                                      and path.endswith(LIVENESS_SUFFIX))
 
 
 def busy_body(max_requests: int) -> bytes:
@@ -135,7 +159,7 @@ class LoadShedding:
         if scope["type"] != "http" or scope["path"].startswith(EXEMPT_PREFIXES):
             await self.app(scope, receive, send)
             return
-        if not await self.admission.acquire():
+        if not await self.admission.acquire(first=is_liveness(scope["path"])):
             prom.REQUESTS_SHED.inc()
             await send_busy(send, busy_body(self.admission.max_requests))
             return

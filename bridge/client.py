@@ -7,6 +7,7 @@ a network failure raises :class:`LinkError`. A successful answer (2xx) touches t
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -14,8 +15,17 @@ import httpx
 
 from bridge.safety import LinkMonitor
 
+log = logging.getLogger(__name__)
 API = "/api/v1/device"
 BRIDGE_VERSION = "0.1.0"
+CONNECT_TIMEOUT_S = 1.0
+"""The bridge's longest wait for a TCP connection to the backend (s)."""
+LINK_RETRIES = 2
+"""Immediate retries of a call whose connection failed (refused, reset, closed): the API
+process that held it may have died; the same URL reaches another one at once."""
+RETRIED_AT_ONCE = (httpx.NetworkError, httpx.RemoteProtocolError, httpx.ConnectTimeout)
+"""Connection failures retried at once; a read timeout is not (the backend is slow, not gone:
+the caller's backoff applies)."""
 
 
 class LinkError(ConnectionError):
@@ -81,14 +91,24 @@ class BackendClient:
     token : the device's API token.
     link : touched on every 2xx answer.
     timeout_s : per-request timeout, on top of a long poll's ``wait_s``.
+    connect_timeout_s : the longest wait for a connection (a loopback or LAN backend accepts
+        in milliseconds; a dead host must not eat the link rule's 3 s).
+    link_retries : immediate retries of a call whose connection was refused, reset or closed
+        (:data:`RETRIED_AT_ONCE`), each on a fresh connection to the same URL: behind a
+        proxy or ``nmes serve --workers N`` the next connection reaches a live API process.
+        Every device call is idempotent, so a blind retry is safe.
     """
 
     def __init__(self, base_url: str, token: str, *, link: LinkMonitor | None = None,
-                 timeout_s: float = 5.0) -> None:
+                 timeout_s: float = 5.0, connect_timeout_s: float = CONNECT_TIMEOUT_S,
+                 link_retries: int = LINK_RETRIES) -> None:
         self.base_url = base_url.rstrip("/")
         self.link = link
         self.timeout_s = timeout_s
-        self._http = httpx.Client(base_url=self.base_url, timeout=timeout_s,
+        self.connect_timeout_s = min(connect_timeout_s, timeout_s)
+        self.link_retries = link_retries
+        self._http = httpx.Client(base_url=self.base_url,
+                                  timeout=httpx.Timeout(timeout_s, connect=self.connect_timeout_s),
                                   headers={"Authorization": f"Bearer {token}"})
 
     def close(self) -> None:
@@ -97,12 +117,20 @@ class BackendClient:
 
     def request(self, method: str, path: str, *, json: Any = None, params: Any = None,
                 extra_timeout_s: float = 0.0) -> ApiResponse:
-        """One call under ``/api/v1/device``; raises :class:`LinkError` on network failure."""
-        try:
-            r = self._http.request(method, API + path, json=json, params=params,
-                                   timeout=self.timeout_s + extra_timeout_s)
-        except httpx.HTTPError as exc:
-            raise LinkError(f"{method} {path}: {exc!r}") from exc
+        """One call under ``/api/v1/device``; raises :class:`LinkError` on network failure
+        (after ``link_retries`` immediate retries of a refused, reset or closed connection)."""
+        timeout = httpx.Timeout(self.timeout_s + extra_timeout_s, connect=self.connect_timeout_s)
+        for attempt in range(self.link_retries + 1):
+            try:
+                r = self._http.request(method, API + path, json=json, params=params,
+                                       timeout=timeout)
+                break
+            except RETRIED_AT_ONCE as exc:
+                if attempt == self.link_retries:
+                    raise LinkError(f"{method} {path}: {exc!r}") from exc
+                log.info("%s %s: connection failed (%r); retrying at once", method, path, exc)
+            except httpx.HTTPError as exc:  # a timeout: the backend is there but slow
+                raise LinkError(f"{method} {path}: {exc!r}") from exc
         try:
             body = r.json() if r.content else None
         except ValueError:

@@ -32,6 +32,9 @@ from bridge.safety import LinkMonitor, PlanRefusedError, SafetyConfig, StopCause
 from bridge.uploader import Uploader, backoff_delay_s
 
 log = logging.getLogger(__name__)
+HEARTBEAT_RETRY_S = 0.5
+"""A failed heartbeat is sent again after this (s), not a full period later: the link rule
+(3 s) counts from the last answer."""
 
 
 @dataclass(frozen=True)
@@ -75,12 +78,18 @@ class _Heartbeat(threading.Thread):
 
     def run(self) -> None:
         b = self.bridge
-        while not b.stopped.wait(b.config.heartbeat_s):
+        wait_s = b.config.heartbeat_s
+        while not b.stopped.wait(wait_s):
             run_id = b.current_run_id
+            wait_s = b.config.heartbeat_s
             try:
-                self.client.heartbeat("running" if run_id else "idle", run_id)
+                resp = self.client.heartbeat("running" if run_id else "idle", run_id)
             except LinkError as exc:
                 log.debug("heartbeat failed: %s", exc)
+                wait_s = min(wait_s, HEARTBEAT_RETRY_S)
+            else:
+                if not resp.ok:  # a busy backend: again when it says, within the link rule
+                    wait_s = min(wait_s, max(HEARTBEAT_RETRY_S, resp.retry_after_s or 0.0))
         self.client.close()
 
 

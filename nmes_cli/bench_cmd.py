@@ -53,6 +53,10 @@ TARGET_OPTIONS: dict[str, list[tuple[str, dict[str, Any]]]] = {
                     "help": "with --devices: send each device's chunks as fast as the server "
                             "answers instead of in real time"}),
         ("--workers", {"type": int, "default": 2, "help": "API processes (uvicorn workers)"}),
+        ("--kill-api-at-s", {"type": float, "default": 0.0, "metavar": "T",
+                             "help": "with --devices and --workers >= 2: SIGKILL one API "
+                                     "process T s into the runs (do the others carry its "
+                                     "chairs without a 3 s gap?)"}),
     ],
     "api-put": [
         ("--puts", {"type": int, "default": 100, "help": "sequential PUTs per round"}),

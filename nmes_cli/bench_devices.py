@@ -11,6 +11,11 @@ network errors (after ``Retry-After`` when the answer has one, as the bridge), t
 report. Devices start spread over one chunk period, their heartbeats over one heartbeat
 period (a bridge's heartbeat has its own clock, not its run's).
 
+``--kill-api-at-s T`` (with ``--workers`` >= 2) SIGKILLs one API process T s into the runs: the
+devices' connections to it break and are reopened to the same address (the supervisor keeps
+the listening socket), so the longest gap without a 2xx says whether the other processes carry
+its chairs within the bridge's 3 s rule.
+
 Measured: PUT latency (p50, p99, max, of the answered attempts; ``delivery_p99_ms`` from a
 chunk's first attempt to its 2xx, retries included), the 503 answers, the longest time any device
 went without a 2xx answer (the bridge's default ``link_lost_s`` is 3 s), the devices above 3 s,
@@ -30,8 +35,10 @@ import random
 import signal
 import statistics
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 CHUNK_S = 0.5
@@ -213,17 +220,25 @@ async def _device(address: tuple[str, int], token: str, run_id: int, bodies: lis
                 await asyncio.sleep(0.2)
 
     async def heartbeat() -> None:
+        from bridge.service import HEARTBEAT_RETRY_S  # a failed one is sent again as soon
+
         beat = json.dumps({"state": "running", "run_id": run_id}).encode()
         # a bridge's heartbeat keeps its own clock, not its runs': phases spread over a period
         await asyncio.sleep(heartbeat_phase_s)
         while not done.is_set():
+            wait_s = HEARTBEAT_S
             try:
                 r = await beat_link.request("POST", "/api/v1/device/heartbeat", headers, beat)
                 if r.status_code == 200:
                     stats.ok()
+                else:  # as the bridge: again soon, when the answer says (its link rule)
+                    stats.errors.append(f"heartbeat {r.status_code}")
+                    stats.shed += r.status_code == 503
+                    wait_s = _retry_delay_s(r, HEARTBEAT_RETRY_S)
             except Exception as exc:
                 stats.errors.append(f"heartbeat {type(exc).__name__}")
-            await asyncio.sleep(HEARTBEAT_S)
+                wait_s = HEARTBEAT_RETRY_S
+            await asyncio.sleep(wait_s)
 
     await asyncio.sleep(max(0.0, start - time.monotonic()))
     stats.last_ok = time.monotonic()
@@ -355,11 +370,23 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         devices = setup(url, args.devices, run_s)
         port = free_port()
         proc = start_server(url, port, args.workers, redis_url=redis_url)
+        killed: dict[str, Any] = {}
+        kill_at_s = float(getattr(args, "kill_api_at_s", 0.0) or 0.0)
+        timer = None
+        if kill_at_s > 0:
+            if args.workers < 2:
+                raise SystemExit("nmes bench api: --kill-api-at-s needs --workers 2 or more")
+            # the devices' runs start 1 s after the simulation does
+            timer = threading.Timer(1.0 + kill_at_s, kill_one_api_process, (proc.pid, killed))
         try:
             load_before, cpu_before = os.getloadavg(), server_cpu_s(proc.pid)
+            if timer is not None:
+                timer.start()
             stats, wall_s = asyncio.run(simulate("127.0.0.1", port, devices, run_s, args.fast))
             load_after, cpu_after = os.getloadavg(), server_cpu_s(proc.pid)
         finally:
+            if timer is not None:
+                timer.cancel()
             stop_server(proc)
         n_chunks = int(run_s / CHUNK_S)
         complete = recordings_complete(url, devices, n_chunks * int(CHUNK_S * RATE_HZ))
@@ -372,9 +399,36 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if cpu_after and out["puts_answered"]:
         api_s = out["server_cpu_s"]["api_user"] + out["server_cpu_s"]["api_system"]
         out["api_cpu_ms_per_put"] = round(api_s * 1e3 / out["puts_answered"], 2)
+    if kill_at_s > 0:
+        out["api_process_killed"] = killed or "none (the runs ended first)"
     out["load_average_1_5_15_before"] = [round(x, 1) for x in load_before]
     out["load_average_1_5_15_after"] = [round(x, 1) for x in load_after]
     return out
+
+
+def api_processes(supervisor_pid: int) -> list[int]:
+    """The API processes of a uvicorn (or ``nmes serve``) started with ``--workers N``: the
+    supervisor's children spawned by multiprocessing. Read from /proc (Linux)."""
+    try:
+        children = Path(f"/proc/{supervisor_pid}/task/{supervisor_pid}/children").read_text()
+    except OSError:
+        return []
+    out = []
+    for pid in (int(c) for c in children.split()):
+        try:
+            if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                out.append(pid)
+        except OSError:
+            continue  # ended meanwhile
+    return out
+
+
+def kill_one_api_process(supervisor_pid: int, killed: dict[str, Any]) -> None:
+    """SIGKILL the first API process of the supervisor (a crash); what was killed when."""
+    pids = api_processes(supervisor_pid)
+    if pids:
+        os.kill(pids[0], signal.SIGKILL)
+        killed.update(pid=pids[0], of=len(pids), at_monotonic_s=round(time.monotonic(), 2))
 
 
 def server_cpu_s(group_id: int) -> dict[str, float]:

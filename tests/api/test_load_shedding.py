@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from sqlalchemy import select, text
 
-from backend.admission import Admission
+from backend.admission import Admission, is_liveness
 from backend.db import is_sqlite, make_engine
 from backend.models import Device
 from backend.services import accounts
@@ -138,6 +138,30 @@ def test_a_longer_line_waits_instead_of_shedding() -> None:
         return [shed, *[await task for task in line]]
 
     assert asyncio.run(scenario()) == [False, True, True, True]
+
+
+def test_liveness_requests_go_to_the_head_of_the_line() -> None:
+    async def scenario() -> list[object]:
+        gate = Admission(max_requests=1, queue_s=5.0, max_line=2)
+        assert await gate.acquire()
+        uploads = [asyncio.create_task(gate.acquire()) for _ in range(2)]
+        await asyncio.sleep(0)
+        shed = await gate.acquire()  # the line is full for an upload...
+        beat = asyncio.create_task(gate.acquire(first=True))  # ...not for a heartbeat
+        await asyncio.sleep(0)
+        gate.release()  # the next slot goes to the heartbeat, behind it the uploads wait
+        got_beat = await asyncio.wait_for(beat, 1.0)
+        await asyncio.sleep(0.01)
+        waiting = [not u.done() for u in uploads]
+        for _ in range(3):
+            gate.release()
+        return [shed, got_beat, waiting, *[await u for u in uploads], gate.in_flight]
+
+    assert asyncio.run(scenario()) == [False, True, [True, True], True, True, 0]
+    assert is_liveness("/api/v1/device/heartbeat")
+    assert is_liveness("/api/v1/device/runs/12/commands")
+    assert not is_liveness("/api/v1/device/runs/12/chunks/3")
+    assert not is_liveness("/api/v1/runs/12/commands")  # the browser's API: not a chair's
 
 
 def test_a_pool_too_small_for_the_request_slots_is_refused() -> None:
