@@ -27,7 +27,7 @@ from backend.audit import Actor
 from backend.dbdeps import DbSession
 from backend.errors import ForbiddenError, UnauthenticatedError
 from backend.models import Device, User, WebSession, utcnow
-from backend.security import real_client_address
+from backend.security import real_client_address, warn_untrusted_forwarder
 
 SESSION_COOKIE = "nmes_session"
 CSRF_COOKIE = "nmes_csrf"
@@ -95,7 +95,9 @@ def client_ip(request: Request) -> str:
     ``NMES_TRUSTED_PROXIES``) the address that proxy saw (``X-Forwarded-For``)."""
     peer = request.client.host if request.client else ""
     proxies = request.app.state.settings.trusted_proxies
-    return real_client_address(peer, request.headers.getlist("x-forwarded-for"), proxies)
+    forwarded_for = request.headers.getlist("x-forwarded-for")
+    warn_untrusted_forwarder(peer, forwarded_for, proxies)
+    return real_client_address(peer, forwarded_for, proxies)
 
 
 _DEVICE_BY_TOKEN = select(Device).where(Device.token_hash == bindparam("token_hash"))

@@ -5,6 +5,7 @@ proxies, and the security headers of every answer (see docs/security.md).
 from __future__ import annotations
 
 import ipaddress
+import logging
 import re
 from collections.abc import Awaitable, Callable, MutableMapping, Sequence
 from typing import Any
@@ -18,6 +19,7 @@ Receive = Callable[[], Awaitable[Message]]
 Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
+log = logging.getLogger(__name__)
 DEFAULT_AFTER_LOGIN = "/patients"
 # RFC 3986 characters of a path, query and fragment; no backslash, space, control character or
 # brace, which browsers rewrite ("\" -> "/", tabs and newlines dropped) into another origin
@@ -79,6 +81,24 @@ def real_client_address(peer: str, forwarded_for: Sequence[str],
             ip = _parse_ip(hop)
             return str(ip) if ip is not None else peer
     return peer
+
+
+_WARNED_FORWARDERS: set[str] = set()
+
+
+def warn_untrusted_forwarder(peer: str, forwarded_for: Sequence[str],
+                             proxies: Sequence[IpNetwork]) -> bool:
+    """Log once per peer (and process) a request that carries ``X-Forwarded-For`` from a peer
+    not in ``NMES_TRUSTED_PROXIES``: most likely a reverse proxy left out of the setting, so
+    every client behind it shares its address (one address counter of the login throttle for a
+    whole clinic, one address in the audit log). Whether it warned now."""
+    if not forwarded_for or peer in _WARNED_FORWARDERS or (proxies and _trusted(peer, proxies)):
+        return False
+    _WARNED_FORWARDERS.add(peer)
+    log.warning("requests from %s carry X-Forwarded-For, but %s is not in NMES_TRUSTED_PROXIES: "
+                "the header is ignored and every client behind it shares its address (login "
+                "throttling, audit log); list the proxy's address if it is yours", peer, peer)
+    return True
 
 
 CSP = "; ".join((

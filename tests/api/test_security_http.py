@@ -3,6 +3,7 @@ answer, /docs with local assets (off in production), the production secret key r
 
 from __future__ import annotations
 
+import logging
 import re
 from pathlib import Path
 
@@ -11,7 +12,7 @@ from fastapi.testclient import TestClient
 from pydantic import ValidationError
 
 from backend.app import create_app
-from backend.security import real_client_address, safe_redirect_path
+from backend.security import real_client_address, safe_redirect_path, warn_untrusted_forwarder
 from backend.settings import DEFAULT_SECRET_KEY, Settings
 from tests.api.world import World
 
@@ -144,6 +145,20 @@ def test_forwarded_for_is_believed_only_from_a_trusted_proxy() -> None:
     assert real_client_address("10.0.0.2", ["not-an-ip"], proxies) == "10.0.0.2"
     assert real_client_address("10.0.0.2", [], proxies) == "10.0.0.2"
     assert real_client_address("10.0.0.2", ["198.51.100.1"], []) == "10.0.0.2"
+
+
+def test_a_proxy_left_out_of_the_trusted_ones_is_named_in_a_warning(
+        caplog: pytest.LogCaptureFixture) -> None:
+    proxies = Settings(NMES_TRUSTED_PROXIES="10.0.0.2").trusted_proxies
+    with caplog.at_level(logging.WARNING, logger="backend.security"):
+        assert not warn_untrusted_forwarder("10.0.0.2", ["198.51.100.1"], proxies)  # trusted
+        assert not warn_untrusted_forwarder("192.0.2.50", [], proxies)  # no header: a client
+        assert warn_untrusted_forwarder("192.0.2.50", ["198.51.100.1"], proxies)
+        assert not warn_untrusted_forwarder("192.0.2.50", ["198.51.100.2"], proxies)  # once
+    assert [r.getMessage() for r in caplog.records] == [
+        "requests from 192.0.2.50 carry X-Forwarded-For, but 192.0.2.50 is not in "
+        "NMES_TRUSTED_PROXIES: the header is ignored and every client behind it shares its "
+        "address (login throttling, audit log); list the proxy's address if it is yours"]
 
 
 def test_a_rho_step_lasts_at_most_the_specs_4_s(world: World) -> None:
