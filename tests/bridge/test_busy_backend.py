@@ -1,12 +1,14 @@
 """The bridge against a real backend that sheds load (503 + Retry-After): the uploader waits as
 told, retries, and delivers every journaled sample once; a shed claim is a warning, not an
-error (uvicorn subprocess, SQLite)."""
+error; a heartbeat is not shed by a full line and goes before the uploads in it (uvicorn
+subprocess, SQLite)."""
 
 from __future__ import annotations
 
 import logging
 import threading
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -109,4 +111,44 @@ def test_a_busy_backend_refusing_a_claim_is_a_warning_not_an_error(
         assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
     finally:
         bridge.close()
+        backend.close()
+
+
+@pytest.mark.slow  # a uvicorn server; the line's order is tested in process (test_load_shedding)
+def test_a_full_line_still_takes_a_heartbeat_first(tmp_path: Path) -> None:
+    backend = LiveBackend(tmp_path, extra_env={"NMES_MAX_REQUESTS": "1",
+                                               "NMES_REQUEST_QUEUE_S": "30",
+                                               "NMES_REQUEST_LINE": "2"})
+    backend.start()
+    answered: list[tuple[str, int]] = []
+    try:
+        with device_client(backend) as device:
+            rid = start_run(backend, device)
+
+            def call(name: str, method: str, path: str, body: Any) -> None:
+                r = device.request(method, path, json=body)
+                answered.append((name, r.status_code))
+
+            with run_locked(backend.db_url, rid):
+                threads = [threading.Thread(target=call, args=(
+                    "holder", "GET", f"/runs/{rid}", None))]
+                threads[0].start()  # holds the one slot, waiting for the lock
+                for seq in range(2):  # fill the line
+                    threads.append(threading.Thread(target=call, args=(
+                        f"put{seq}", "PUT", f"/runs/{rid}/chunks/{seq}", bridge_chunk(seq))))
+                    threads[-1].start()
+                wait_until_busy(backend)  # the line is full: /readyz is shed at once
+                threads.append(threading.Thread(target=call, args=(
+                    "heartbeat", "POST", "/heartbeat",
+                    {"bridge_version": "test", "state": "running", "run_id": rid})))
+                threads[-1].start()
+                threading.Event().wait(0.5)  # the heartbeat reaches the server's line
+                assert answered == []
+            for th in threads:
+                th.join(60)
+        # not shed although the line was full, and served before the uploads ahead of it
+        assert answered[:2] == [("holder", 200), ("heartbeat", 200)], answered
+        assert sorted(name for name, _ in answered[2:]) == ["put0", "put1"], answered
+        assert all(code in (200, 201) for _, code in answered[2:]), answered
+    finally:
         backend.close()
