@@ -217,3 +217,12 @@ def test_settings_pick_the_broker() -> None:
     with pytest.raises(ValueError, match="NMES_TRAINING_CONFIG"):
         _settings(NMES_TRAINING_CONFIG='{"hidden_units": 0, "name": "x"}'
                   ).identification_config()
+
+
+def test_the_heartbeat_must_be_able_to_renew_the_lease() -> None:
+    defaults = _settings()
+    assert defaults.job_lease_s <= 20 and defaults.sweep_interval_s < defaults.job_lease_s
+    assert defaults.progress_interval_s * 4 <= defaults.job_lease_s
+    with pytest.raises(ValueError, match="NMES_PROGRESS_INTERVAL_S=3 is too long for "
+                                         "NMES_JOB_LEASE_S=10"):
+        _settings(NMES_PROGRESS_INTERVAL_S=3, NMES_JOB_LEASE_S=10)
