@@ -5,8 +5,8 @@ running is a ``login_checks`` row (deleted when the check ends), so parallel rig
 are no longer counted as failures while 30 parallel wrong ones still get at most 5 checks
 (backend/services/throttle.py). Past counters are kept: they counted at least the failures.
 
-Revision ID: 0010
-Revises: 0009
+Revision ID: 0011
+Revises: 0010
 Create Date: 2026-12-24 22:00:00
 """
 
@@ -17,8 +17,8 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from alembic import op
 
-revision: str = '0010'
-down_revision: str | None = '0009'
+revision: str = '0011'
+down_revision: str | None = '0010'
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
