@@ -544,7 +544,8 @@ def test_a_failing_port_handed_over_open_ends_the_adapter_with_a_clear_log_line(
         stimulate(emulator, stim)
         emulator.unplug()
         assert wait_for(lambda: stim.error is not None)
-        assert "out of use until the bridge restarts" in caplog.text
+        # the reader thread logs right after it sets the error: wait for the line too
+        assert wait_for(lambda: "out of use until the bridge restarts" in caplog.text)
         with pytest.raises(StimulatorError) as stopped:
             stim.stop()
         assert stopped.value.stop_cause == "stimulator_lost"
