@@ -48,6 +48,10 @@ ONE_ACTIVE_RUN_WHERE = f"status IN ({', '.join(repr(s) for s in RUN_ACTIVE)})"
 0004 writes the same condition)."""
 
 
+DEFAULT_TIMEZONE = "UTC"
+"""A clinic's time zone until an admin sets it (IANA name)."""
+
+
 def utcnow() -> dt.datetime:
     """The current time, timezone-aware UTC."""
     return dt.datetime.now(dt.UTC)
@@ -91,6 +95,9 @@ class Clinic(Base):
     __tablename__ = "clinics"
     id: Mapped[int] = mapped_column(primary_key=True)
     name: Mapped[str] = mapped_column(String(200), unique=True)
+    timezone: Mapped[str] = mapped_column(String(64), default=DEFAULT_TIMEZONE,
+                                          server_default=DEFAULT_TIMEZONE)
+    """The IANA time zone the clinic's pages show times in (migration 0010)."""
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 

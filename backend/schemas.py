@@ -5,10 +5,12 @@ from __future__ import annotations
 import datetime as dt
 import re
 from typing import Annotated, Any, Literal
+from zoneinfo import available_timezones
 
 from fastapi import Path
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, computed_field
 
+from backend.models import DEFAULT_TIMEZONE
 from backend.services.recording_store import MAX_CHUNK_SAMPLES, MAX_CHUNKS
 from backend.services.run_text import stall_text
 from nmes.control import STIMULATOR_PW_LIMIT_US
@@ -85,10 +87,30 @@ class LoginIn(BaseModel):
     password: Annotated[str, Field(min_length=1, max_length=200), AfterValidator(_no_nul)]
 
 
+def _known_timezone(value: str) -> str:
+    if value not in available_timezones():
+        raise ValueError(f"unknown time zone {value!r} (an IANA name such as Europe/Zurich)")
+    return value
+
+
+TimeZoneName = Annotated[str, Field(min_length=1, max_length=64),
+                         AfterValidator(_known_timezone)]
+"""An IANA time zone name (``Europe/Zurich``, ``UTC``)."""
+
+
 class ClinicIn(BaseModel):
     """A new clinic."""
 
     name: Name
+    timezone: TimeZoneName = DEFAULT_TIMEZONE
+
+
+class ClinicPatch(BaseModel):
+    """What an admin changes of a clinic."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    timezone: TimeZoneName
 
 
 class ClinicOut(Orm):
@@ -96,6 +118,7 @@ class ClinicOut(Orm):
 
     id: int
     name: str
+    timezone: str
     created_at: dt.datetime
 
 

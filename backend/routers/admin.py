@@ -26,6 +26,7 @@ from backend.schemas import (
     AuditVerifyOut,
     ClinicIn,
     ClinicOut,
+    ClinicPatch,
     DeviceIn,
     DeviceOut,
     DeviceWithToken,
@@ -48,8 +49,20 @@ def list_clinics(principal: AdminPrincipal, db: DbSession) -> list[Clinic]:
 @router.post("/clinics", response_model=ClinicOut, status_code=201)
 def create_clinic(body: ClinicIn, principal: PlatformPrincipal, db: DbSession) -> Clinic:
     """Add a clinic (platform admins)."""
-    clinic = accounts.create_clinic(db, name=body.name)
-    audit_event(db, principal, "create", "clinic", clinic.id, name=clinic.name)
+    clinic = accounts.create_clinic(db, name=body.name, timezone=body.timezone)
+    audit_event(db, principal, "create", "clinic", clinic.id, name=clinic.name,
+                timezone=clinic.timezone)
+    return clinic
+
+
+@router.patch("/clinics/{clinic_id}", response_model=ClinicOut)
+def update_clinic(clinic_id: PathId, body: ClinicPatch, principal: AdminPrincipal,
+                  request: Request, db: DbSession) -> Clinic:
+    """Set the clinic's time zone (its admins and platform admins)."""
+    authorize_audited(db, request, principal, Perm.ADMIN, clinic_id=clinic_id,
+                      what=f"clinic {clinic_id}")
+    clinic = accounts.set_clinic_timezone(db, clinic_id=clinic_id, timezone=body.timezone)
+    audit_event(db, principal, "update", "clinic", clinic.id, timezone=clinic.timezone)
     return clinic
 
 

@@ -11,10 +11,12 @@ not at redirects (303) to the page of the step it is at.
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 from collections.abc import Callable, Coroutine
 from pathlib import Path
 from typing import Annotated, Any
+from zoneinfo import ZoneInfo
 
 import plotly
 from fastapi import APIRouter, FastAPI, Query, Request, Response
@@ -23,7 +25,10 @@ from fastapi.responses import HTMLResponse, RedirectResponse
 from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
+from jinja2 import pass_context
+from jinja2.runtime import Context
 from markupsafe import Markup
+from sqlalchemy.orm import object_session
 
 from backend.auth import (
     AdminPrincipal,
@@ -35,8 +40,9 @@ from backend.auth import (
 from backend.dbdeps import DbSession
 from backend.deps import AuditRequestDep, PatientDep, TherapySessionDep, audit_access
 from backend.errors import DomainError, validation_detail, validation_errors
+from backend.models import DEFAULT_TIMEZONE
 from backend.security import safe_redirect_path
-from backend.services import history, pages, report
+from backend.services import accounts, history, pages, report
 from backend.services.pages import STEP_PAGES
 
 FRONTEND = Path(__file__).resolve().parents[2] / "frontend"
@@ -94,8 +100,21 @@ def mount_static(app: FastAPI) -> None:
 
 
 def _page(request: Request, name: str, principal: Principal, **context: Any) -> Response:
-    return templates.TemplateResponse(request, name, {"user": principal.user, "axes": AXES,
-                                                      **context})
+    user = principal.user
+    db = object_session(user) if user is not None else None
+    tz = (accounts.clinic_timezone(db, clinic_id=user.clinic_id)
+          if user is not None and db is not None else DEFAULT_TIMEZONE)
+    return templates.TemplateResponse(request, name, {"user": user, "axes": AXES,
+                                                      "clinic_tz": tz, **context})
+
+
+@pass_context
+def _clinic_time(ctx: Context, value: dt.datetime | None, fmt: str = "%Y-%m-%d %H:%M") -> str:
+    """A stored (UTC) time in the time zone of the user's clinic, with the zone's name."""
+    if value is None:
+        return ""
+    local = value.astimezone(ZoneInfo(ctx.get("clinic_tz") or DEFAULT_TIMEZONE))
+    return f"{local.strftime(fmt)} {local.tzname()}"
 
 
 def _json(value: Any) -> Markup:
@@ -105,6 +124,7 @@ def _json(value: Any) -> Markup:
 
 
 templates.env.filters["tojson_script"] = _json
+templates.env.filters["clinic_time"] = _clinic_time
 templates.env.filters["num"] = lambda v, nd=2: "NC" if v is None else f"{float(v):.{nd}f}"
 
 

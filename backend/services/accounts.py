@@ -19,7 +19,7 @@ from backend.errors import (
     ThrottledError,
     UnauthenticatedError,
 )
-from backend.models import Clinic, Device, User, WebSession, utcnow
+from backend.models import DEFAULT_TIMEZONE, Clinic, Device, User, WebSession, utcnow
 from backend.services import throttle
 
 ROLES = ("platform_admin", "admin", "clinician")
@@ -38,14 +38,30 @@ def _dummy_hash() -> str:
     return password_hasher().hash(secrets.token_urlsafe(16))
 
 
-def create_clinic(db: Session, *, name: str) -> Clinic:
-    """Add a clinic; 409 if the name is taken."""
+def create_clinic(db: Session, *, name: str, timezone: str = DEFAULT_TIMEZONE) -> Clinic:
+    """Add a clinic (its pages show times in ``timezone``, an IANA name); 409 if the name is
+    taken."""
     if db.scalar(select(Clinic).where(Clinic.name == name)):
         raise ConflictError(f"a clinic named {name!r} exists")
-    clinic = Clinic(name=name)
+    clinic = Clinic(name=name, timezone=timezone)
     db.add(clinic)
     db.flush()
     return clinic
+
+
+def set_clinic_timezone(db: Session, *, clinic_id: int, timezone: str) -> Clinic:
+    """The time zone (IANA name, checked by the API's schema) the clinic's pages show
+    times in; 404 for an unknown clinic."""
+    clinic = get_or_404(db, Clinic, clinic_id, "clinic")
+    clinic.timezone = timezone
+    db.flush()
+    return clinic
+
+
+def clinic_timezone(db: Session, *, clinic_id: int | None) -> str:
+    """The IANA time zone of clinic ``clinic_id`` (:data:`DEFAULT_TIMEZONE` for none)."""
+    clinic = db.get(Clinic, clinic_id) if clinic_id is not None else None
+    return clinic.timezone if clinic is not None else DEFAULT_TIMEZONE
 
 
 def list_clinics(db: Session, *, clinic_id: int | None = None) -> list[Clinic]:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import datetime as dt
 from dataclasses import dataclass, field
+from typing import Any
 
 from sqlalchemy import ColumnElement, func, select
 from sqlalchemy.orm import Session
@@ -146,6 +147,49 @@ def audit_page(db: Session, query: AuditFilter, *, limit: int = PAGE_DEFAULT,
     return AuditPage(entries=entries, limit=limit, filter=query,
                      older_before_id=entries[-1].id if more_older else None,
                      newer_after_id=entries[0].id if more_newer else None)
+
+
+def fold_repeated_reads(entries: list[AuditEntry]) -> list[dict[str, Any]]:
+    """The rows of the audit page: runs of consecutive ``read`` entries of one actor on one
+    resource (a page polling a job or a run: "read job 4" seven times in a row) folded into
+    one row, every other entry a row of its own.
+
+    Parameters
+    ----------
+    entries : a page of entries, newest first.
+
+    Returns
+    -------
+    Per row: ``entry`` (the newest of the run), ``count``, ``first_at`` (when the oldest of
+    the run was written), ``ids`` (every folded id) and ``detail`` (the entry's detail as
+    ``(key, value in words)`` pairs).
+    """
+    rows: list[dict[str, Any]] = []
+    for e in entries:
+        last = rows[-1] if rows else None
+        key = (e.actor_kind, e.actor_name, e.action, e.resource, e.resource_id, e.patient_id)
+        if last is not None and e.action == "read" and last["key"] == key:
+            last["count"] += 1
+            last["first_at"] = e.at
+            last["ids"].append(e.id)
+            continue
+        rows.append({"key": key, "entry": e, "count": 1, "first_at": e.at, "ids": [e.id],
+                     "detail": detail_pairs(e.detail)})
+    return rows
+
+
+def detail_pairs(detail: dict[str, Any] | None) -> list[tuple[str, str]]:
+    """An entry's detail for reading: ``(key with spaces, value)`` pairs; lists joined with
+    commas, nested objects as ``key=value`` lists, empty values left out."""
+    def words(v: Any) -> str:
+        if isinstance(v, dict):
+            return ", ".join(f"{k}={words(x)}" for k, x in v.items())
+        if isinstance(v, list | tuple):
+            return ", ".join(words(x) for x in v)
+        return str(v)
+
+    return [(k.replace("_", " "), words(v)) for k, v in (detail or {}).items()
+            if v not in (None, "", [], {})]
 
 
 def _exists(db: Session, where: list[ColumnElement[bool]], extra: ColumnElement[bool]) -> bool:

@@ -1,4 +1,5 @@
-"""The per-patient history page's read model: the paper's tables, bar plots, every run.
+"""The per-patient history page's read model: the patient's progress across sessions (the
+page opens at it), the paper's tables, bar plots, every run.
 
 Only complete runs (``Run.complete``: reached their planned duration, see docs/ui.md) count in
 the tables and the means; the incomplete ones are listed apart with their stop cause in words.
@@ -170,6 +171,36 @@ def learning_view(session_list: Sequence[TherapySession], run_list: Sequence[Run
     return out
 
 
+def progress_view(session_list: Sequence[TherapySession],
+                  run_list: Sequence[Run]) -> dict[str, list[Any]]:
+    """The patient's progress across sessions, one list per series (index = session, oldest
+    first), for the chart at the top of the history page.
+
+    ``sessions`` ("S1", ...), ``dates`` (ISO), ``rho_min_us``, ``rho_max_us``,
+    ``pw_upper_us`` (the session's PW bound), ``current_ma``, ``comfort_0_10`` (the
+    session's rating) and per reference ``rmse_<ref>_deg``: the best tracking RMSE of the
+    session's counted runs of that reference (tuned or empirical gains; None when neither
+    counted, or both were NC). None wherever a session has no value.
+    """
+    by_session: dict[int | None, list[Run]] = {}
+    for r in run_list:
+        by_session.setdefault(r.session_id, []).append(r)
+    out: dict[str, list[Any]] = {k: [] for k in (
+        "sessions", "dates", "rho_min_us", "rho_max_us", "pw_upper_us", "current_ma",
+        "comfort_0_10", *(f"rmse_{ref}_deg" for ref in REFERENCES))}
+    for s in session_list:
+        out["sessions"].append(f"S{s.number}")
+        out["dates"].append(s.session_date.isoformat())
+        for key in ("rho_min_us", "rho_max_us", "pw_upper_us", "current_ma", "comfort_0_10"):
+            out[key].append(getattr(s, key))
+        mine = by_session.get(s.id, [])
+        for ref in REFERENCES:
+            rmses = [_cell(counted_run(mine, ref, src))["rmse"] for src in SOURCES]
+            finite = [float(v) for v in rmses if v is not None]
+            out[f"rmse_{ref}_deg"].append(min(finite) if finite else None)
+    return out
+
+
 def history_page(db: Session, *, patient: Patient) -> dict[str, Any]:
     """Per-patient history: the paper's tables, RMSE bar plots and every run's plot."""
     session_list = sessions.list_sessions(db, patient_id=patient.id)
@@ -190,6 +221,7 @@ def history_page(db: Session, *, patient: Patient) -> dict[str, Any]:
             "lineage": {mv.id: modeling.model_lineage(db, model_id=mv.id) for mv in models},
             "bars": bars, "runs": shown,
             "learning": learning_view(session_list, run_list, tunings),
+            "progress": progress_view(session_list, run_list),
             "incomplete": [r for r in shown if r["kind"] in ("controlled", "imported")
                            and not r["complete"]],
             "simulated": simulated_traces(run_list, tunings),

@@ -12,6 +12,7 @@ import itertools
 from collections.abc import Sequence
 from typing import Any
 from urllib.parse import urlencode
+from zoneinfo import available_timezones
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -65,6 +66,17 @@ JOB_LABELS = {
         "Preparing the next session (model retrained on all past data, gains tuned)",
 }
 """What a job does, in the clinician's words, by (kind, target)."""
+CONTROLLED_PLAN = (("sine", "tuned"), ("sine", "empirical"), ("step", "tuned"),
+                   ("step", "empirical"))
+"""The controlled runs planned in a session (SPEC section 2), in the order the page offers
+them: per reference the tuned gains, then the empirical gains of the paper."""
+NEAR_BOUND_FRACTION = 0.95
+"""The live run warns of fatigue when the delivered PW stays at or above this fraction of the
+run's PW bound ..."""
+NEAR_BOUND_HOLD_S = 3.0
+"""... for this long (s): the controller has no room left to extend the knee further."""
+DEFAULT_STEP_PW_US = 150
+"""The rho page's first step PW (µs) when neither this nor a past session gives one."""
 
 
 def run_view(run: Run) -> dict[str, Any]:
@@ -211,6 +223,68 @@ def _crossing(ordered: Sequence[tuple[float, float]], theta_deg: float) -> float
     return None
 
 
+def ran_s(run: Run) -> float:
+    """How long a finished run stimulated (s): its planned duration when complete, else the
+    time it stopped at (0 for a run that never started)."""
+    if run.status not in RUN_FINISHED:
+        return 0.0
+    return float(run.duration_s if run.complete else (run.stop_t_s or 0.0))
+
+
+def controlled_plan(run_list: Sequence[Run], tuned_refs: set[str]) -> dict[str, Any]:
+    """The controlled runs of the session against the plan (:data:`CONTROLLED_PLAN`).
+
+    Parameters
+    ----------
+    run_list : the session's runs.
+    tuned_refs : the references with chosen tuned gains (a tuned run of another reference
+        cannot be planned).
+
+    Returns
+    -------
+    ``items`` (per planned run: reference, gains source, label, ``done`` = a complete run of
+    it exists, ``available``), ``next`` (the first available run not done, or None),
+    ``n_done`` / ``n_planned`` (over the available runs) and ``missing`` (labels of the
+    available runs not done: what closing now gives up).
+    """
+    items = []
+    for ref, src in CONTROLLED_PLAN:
+        done = any(r.kind == "controlled" and r.reference == ref and r.gains_source == src
+                   and r.complete for r in run_list)
+        items.append({"reference": ref, "source": src, "label": f"{ref} reference, {src} gains",
+                      "done": done, "available": src != "tuned" or ref in tuned_refs})
+    planned = [i for i in items if i["available"]]
+    todo = [i for i in planned if not i["done"]]
+    return {"items": items, "next": todo[0] if todo else None,
+            "n_done": len(planned) - len(todo), "n_planned": len(planned),
+            "missing": [i["label"] for i in todo]}
+
+
+def previous_rho(db: Session, session: TherapySession) -> dict[str, Any] | None:
+    """rho_min / rho_max of the patient's last session that saved them (the rho page's
+    starting point), or None."""
+    last = db.scalar(select(TherapySession).where(
+        TherapySession.patient_id == session.patient_id,
+        TherapySession.number < session.number, TherapySession.rho_min_us.is_not(None))
+        .order_by(TherapySession.number.desc()).limit(1))
+    if last is None:
+        return None
+    return {"number": last.number, "rho_min_us": last.rho_min_us,
+            "rho_max_us": last.rho_max_us}
+
+
+def rho_step_pw_us(points: Sequence[dict[str, Any]], previous: dict[str, Any] | None) -> int:
+    """The PW the rho page offers for the next step (µs): that of this session's last single
+    step (the clinician goes on from there), else last session's rho_min, else
+    :data:`DEFAULT_STEP_PW_US`."""
+    singles = [p for p in points if p["mode"] == "single" and p["pw_us"] is not None]
+    if singles:
+        return round(max(singles, key=lambda p: p["run_id"])["pw_us"])
+    if previous and previous.get("rho_min_us"):
+        return round(previous["rho_min_us"])
+    return DEFAULT_STEP_PW_US
+
+
 def job_label(kind: str, params: dict[str, Any] | None) -> str:
     """The label of a job of ``kind`` (its ``target`` parameter decides for preparations)."""
     target = (params or {}).get("target") if kind == "prepare_next_session" else None
@@ -251,6 +325,8 @@ def wizard_page(db: Session, *, session: TherapySession) -> dict[str, Any]:
     advice = sessions.RHO_ADVICE_FRACTION
     views = [run_view(r) for r in run_list]
     ended = [v for v in views if v["status"] in RUN_FINISHED]
+    tuning = _tuning_view(db, session)
+    previous = previous_rho(db, session)
     return {
         "session": session, "patient": patient, "runs": views,
         "last_run": ended[-1] if ended else None,
@@ -269,13 +345,19 @@ def wizard_page(db: Session, *, session: TherapySession) -> dict[str, Any]:
         "identification_s": IDENTIFICATION_RUN_S[patient.condition],
         "controlled_s": RUN_DURATION_S[patient.condition],
         "empirical_gains": paper.gains_dict(paper.empirical_gains(session.number)),
-        "tuning": _tuning_view(db, session), "jobs": _session_jobs(db, session),
+        "tuning": tuning, "jobs": _session_jobs(db, session),
         "rho_rest_s": RHO_REST_S, "rho_search_steps": RHO_SEARCH_MAX_STEPS,
         "rho_search_s": runs_service.RHO_AUTO_MAX_S, "transient_s": TRANSIENT_S,
         "in_band_fraction": IN_BAND_FRACTION,
         "rest_s": paper.REST_BETWEEN_RUNS_S, "states": page_vocabulary(),
         "complete_fraction": COMPLETE_FRACTION,
         "stop_causes": stop_causes_json(), **model_state(db, patient.id),
+        "previous_rho": previous, "rho_step_pw_us": rho_step_pw_us(points, previous),
+        "controlled_plan": controlled_plan(run_list, {t["reference"] for t in tuning
+                                                      if t["chosen_index"] is not None}),
+        "clock": {"session_started_at": session.created_at,
+                  "stimulation_s": sum(ran_s(r) for r in run_list)},
+        "near_bound_fraction": NEAR_BOUND_FRACTION, "near_bound_hold_s": NEAR_BOUND_HOLD_S,
     }
 
 
@@ -295,8 +377,9 @@ def admin_users_page(db: Session, *, clinic_id: int | None = None) -> dict[str, 
 
 
 def admin_clinics_page(db: Session, *, clinic_id: int | None = None) -> dict[str, Any]:
-    """Clinics: list and create."""
-    return {"clinics": _clinics(db, clinic_id), "tab": "clinics"}
+    """Clinics: list, create, set their time zone (offered from the IANA names)."""
+    return {"clinics": _clinics(db, clinic_id), "tab": "clinics",
+            "timezones": sorted(available_timezones())}
 
 
 def admin_devices_page(db: Session, *, clinic_id: int | None = None) -> dict[str, Any]:
@@ -316,7 +399,8 @@ def admin_audit_page(db: Session, query: audit_log.AuditFilter, *, limit: int,
              if page.older_before_id is not None else None)
     newer = (f"/admin/audit?{urlencode({**params, 'after_id': page.newer_after_id})}"
              if page.newer_after_id is not None else None)
-    return {"entries": page.entries, "filter": query, "limit": limit,
+    return {"entries": page.entries, "rows": audit_log.fold_repeated_reads(page.entries),
+            "filter": query, "limit": limit,
             "older_url": older, "newer_url": newer,
             "newest_url": f"/admin/audit?{urlencode(params)}" if before_id or after_id else None,
             "page_max": audit_log.PAGE_MAX, "actions": audit_log.ACTIONS, "tab": "audit",

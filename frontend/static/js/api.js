@@ -15,6 +15,9 @@ function csrfToken() {
   return m ? decodeURIComponent(m[1]) : "";
 }
 
+const LOGIN_PATH = "/api/v1/auth/login";
+const LOGIN_WORDS = { 401: "Wrong user name or password", 429: "Too many failed logins" };
+
 const STATUS_WORDS = {
   401: "You are not logged in (or the session expired)",
   403: "Not allowed",
@@ -43,6 +46,11 @@ export async function api(method, path, body) {
   try { data = text ? JSON.parse(text) : null; } catch { data = null; }
   if (!resp.ok) {
     const detail = (data && data.detail) || text || resp.statusText;
+    // a failed login is not an expired session: say what went wrong with the form
+    if (path === LOGIN_PATH && LOGIN_WORDS[resp.status]) {
+      const text401 = resp.status === 401 ? `${LOGIN_WORDS[401]}. Check both and try again.` : `${LOGIN_WORDS[429]}: ${detail}`;
+      throw new ApiError(resp.status, text401, data);
+    }
     const prefix = STATUS_WORDS[resp.status] || `Error ${resp.status}`;
     throw new ApiError(resp.status, `${prefix}: ${detail}`, data);
   }

@@ -71,5 +71,8 @@ if (logout) {
   });
 }
 
+// the session clock of the wizard pages
+if (document.getElementById("session-clock")) import("./clock.js");
+
 // job progress bars anywhere on the page
 if (document.querySelector(".job-progress")) import("./jobs.js");

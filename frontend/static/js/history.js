@@ -1,5 +1,6 @@
-// History: RMSE bar plots and, as they scroll into view, each run's recorded response beside
-// the model's simulated response.
+// History: the patient's progress across sessions at the top; folded below, RMSE bar plots,
+// the gains tried and, as they scroll into view, each run's recorded response beside the
+// model's simulated response.
 import { api, pageData, showError } from "./api.js";
 import { AXES, CONFIG, COLORS, runTraces, twoPanelLayout } from "./plots.js";
 import "./app.js";
@@ -39,12 +40,22 @@ function tried(id, ref) {
               symbol: runs.map((r) => (r.rmse_deg === null ? "x" : SYMBOLS[r.origin] || "circle") + (r.complete ? "" : "-open")),
               line: { width: 1, color: "#333" } },
   }));
+  // one x axis per panel (each anchored under its own panel, with its ticks; all four show
+  // the same sessions), the axis title only under the last panel; the gaps between the
+  // panels leave room for the tick labels
   const layout = { title: { text: `${ref}: gains tried (○ IGA, ◇ proposal, □ empirical)`, font: { size: 14 } },
-                   height: 420, margin: { t: 40, b: 45, l: 60, r: 15 },
-                   xaxis: { title: { text: AXES.session }, dtick: 1 } };
+                   height: 620, margin: { t: 40, b: 50, l: 60, r: 15 } };
+  const sessions = runs.map((r) => r.session);
+  const range = [Math.min(...sessions) - 0.5, Math.max(...sessions) + 0.5];
+  const gap = 0.07, h = (1 - 3 * gap) / 4;
   GAINS.forEach((g, i) => {
-    layout[i ? `yaxis${i + 1}` : "yaxis"] = { title: { text: g }, domain: [1 - (i + 1) * 0.25 + 0.03, 1 - i * 0.25] };
+    const top = 1 - i * (h + gap);
+    const n = i ? String(i + 1) : "";
+    layout[`yaxis${n}`] = { title: { text: g }, domain: [top - h, top], anchor: `x${n}` };
+    layout[`xaxis${n}`] = { anchor: `y${n}`, dtick: 1, range, ...(i ? { matches: "x" } : {}),
+                            ...(i === 3 ? { title: { text: AXES.session } } : {}) };
   });
+  traces.forEach((t, i) => { t.xaxis = i ? `x${i + 1}` : "x"; });
   window.Plotly.newPlot(el, traces, layout, CONFIG);
 }
 
@@ -70,6 +81,35 @@ function learning(id, ref) {
   }, CONFIG);
 }
 
+// the patient's progress: one chart, three panels over the sessions (by date) sharing the x
+// axis: PW (rho_min, rho_max, bound), tracking RMSE per reference, current and comfort
+function progress(id) {
+  const p = data.progress;
+  const el = document.getElementById(id);
+  if (!p.sessions.length) { el.textContent = "No session yet."; return; }
+  const x = p.sessions.map((s, i) => `${s}<br>${p.dates[i]}`);
+  const line = (y, name, color, extra = {}) => ({ x, y, name, mode: "lines+markers", connectgaps: true,
+    line: { color }, marker: { color, size: 8 }, ...extra });
+  const traces = [
+    line(p.rho_min_us, "rho_min (µs)", "#6a3d9a", { legendgroup: "pw" }),
+    line(p.rho_max_us, "rho_max (µs)", "#1f5fa8", { legendgroup: "pw" }),
+    line(p.pw_upper_us, "PW bound (µs)", "#c62828", { legendgroup: "pw", line: { color: "#c62828", dash: "dot" } }),
+    line(p.rmse_sine_deg, "RMSE sine (deg)", "#2ca02c", { yaxis: "y2" }),
+    line(p.rmse_step_deg, "RMSE step (deg)", "#ff7f0e", { yaxis: "y2" }),
+    line(p.current_ma, "current (mA)", "#444444", { yaxis: "y3" }),
+    line(p.comfort_0_10, "comfort / pain (0–10)", "#b26a00", { yaxis: "y4", line: { color: "#b26a00", dash: "dash" } }),
+  ];
+  window.Plotly.newPlot(el, traces, {
+    height: 560, margin: { t: 20, b: 60, l: 70, r: 70 },
+    legend: { orientation: "h", y: -0.14 },
+    xaxis: { type: "category", anchor: "y3", title: { text: "" } },
+    yaxis: { title: { text: AXES.pw }, domain: [0.70, 1], rangemode: "tozero" },
+    yaxis2: { title: { text: AXES.rmse }, domain: [0.37, 0.63], rangemode: "tozero" },
+    yaxis3: { title: { text: "current (mA)" }, domain: [0, 0.30], rangemode: "tozero" },
+    yaxis4: { title: { text: "comfort / pain (0–10)" }, overlaying: "y3", side: "right", range: [0, 10.5] },
+  }, CONFIG);
+}
+
 async function plotRun(el) {
   const id = el.dataset.run;
   try {
@@ -84,6 +124,7 @@ async function plotRun(el) {
 }
 
 window.addEventListener("load", () => {
+  try { progress("progress-chart"); } catch (err) { showError(err); }
   try { bars("bar-sine", "sine"); bars("bar-step", "step"); } catch (err) { showError(err); }
   try {
     for (const ref of ["sine", "step"]) { tried(`tried-${ref}`, ref); learning(`learning-${ref}`, ref); }
@@ -95,4 +136,10 @@ window.addEventListener("load", () => {
     }
   }, { rootMargin: "300px" });
   lazy.forEach((el) => io.observe(el));
+  // plots drawn inside a folded section take their size when it opens
+  for (const d of document.querySelectorAll("details.fold")) {
+    d.addEventListener("toggle", () => {
+      if (d.open) d.querySelectorAll(".js-plotly-plot").forEach((el) => window.Plotly.Plots.resize(el));
+    });
+  }
 });

@@ -15,6 +15,7 @@ function place(xMm, yMm, { fill = true } = {}) {
   spot.setAttribute("transform", `translate(${X0 - xMm},${Y0 - yMm})`);
   spot.hidden = false;
   spot.removeAttribute("hidden");
+  spot.style.display = ""; // hidden until placed: no stray mark at the diagram's origin
   if (fill) { xIn.value = xMm; yIn.value = yMm; }
   svg.setAttribute("aria-valuetext", `x ${xMm} mm, y ${yMm} mm`);
 }

@@ -20,6 +20,8 @@ const page = pageData();
 const CAUSES = page.stop_causes || {};
 const RHO_REST_S = page.rho_rest_s; // the bridge's rest between two rho steps (s)
 const RHO_STEPS = page.rho_search_steps; // the automatic search's budget of steps
+const NEAR_FRACTION = page.near_bound_fraction || 0.95; // backend/services/pages.py
+const NEAR_HOLD_S = page.near_bound_hold_s || 3;
 
 const $ = (id) => document.getElementById(id);
 const esc = (s) => String(s).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
@@ -140,6 +142,52 @@ function showRest(rest) {
   box.hidden = false;
 }
 
+/** The large state line of the run panel: ``on`` (pulses go out), ``rest`` (a run without
+ * pulses for now), ``wait`` or ``off``. */
+function setStimState(kind, words) {
+  const box = $("stim-state");
+  if (!box) return;
+  box.className = `stim-state ${kind}`;
+  $("stim-words").textContent = words;
+}
+
+/** The live readouts and the fatigue cue: the PW at (near) its bound for seconds means the
+ * controller has no room left, the muscle is tiring. */
+class Readouts {
+  constructor(run) {
+    this.bound = run.pw_upper_us;
+    this.nearSince = null;
+    this.reference = run.kind === "controlled";
+    if (!$("readouts")) return;
+    document.querySelectorAll("#readouts .ro-ref").forEach((el) => { el.hidden = !this.reference; });
+    $("ro-bound").textContent = Math.round(this.bound);
+    for (const id of ["ro-angle", "ro-ref", "ro-error", "ro-pw"]) $(id).textContent = "—";
+    $("near-bound").hidden = true;
+  }
+
+  update(cols, i) {
+    if (!$("readouts")) return;
+    const angle = cols.angle_deg[i], pw = cols.pw_us[i], t = cols.t_s[i];
+    $("ro-angle").textContent = angle.toFixed(1);
+    $("ro-pw").textContent = Math.round(pw);
+    if (this.reference && cols.ref_deg) {
+      const ref = cols.ref_deg[i];
+      $("ro-ref").textContent = ref.toFixed(1);
+      $("ro-error").textContent = (ref - angle).toFixed(1);
+    }
+    if (pw >= NEAR_FRACTION * this.bound) {
+      if (this.nearSince === null) this.nearSince = t;
+    } else this.nearSince = null;
+    const held = this.nearSince === null ? 0 : t - this.nearSince;
+    const warn = $("near-bound");
+    if (held >= NEAR_HOLD_S) {
+      warn.textContent = `The PW has stayed at its bound (${Math.round(this.bound)} µs) for ${held.toFixed(0)} s: the controller has no room left and the muscle may be tiring (fatigue). Watch the knee; stop and let the patient rest if it sinks.`;
+      warn.hidden = false;
+    } else if (this.nearSince === null) warn.hidden = true;
+    return pw > 0;
+  }
+}
+
 export function watchRun(run, { title } = {}) {
   if (current && current.run.id === run.id) return current.done; // watched already
   const panel = $("run-panel");
@@ -168,6 +216,10 @@ async function follow(state, title) {
                                               durationS: run.duration_s, tsS: run.ts_s,
                                               pwUpperUs: run.pw_upper_us });
   let over = false; // the bridge reported the end: stimulation is off
+  const readouts = new Readouts(run);
+  const settings = $("stim-settings");
+  if (settings) settings.textContent = run.current_ma ? `${run.current_ma} mA · ${run.frequency_hz} Hz` : "";
+  setStimState("wait", "Waiting for the device");
   let lastStep = 0; // the automatic rho search's step number (column step; 0 while resting)
   const onChunk = (cols) => {
     plot.append(cols);
@@ -175,6 +227,9 @@ async function follow(state, title) {
     const t = cols.t_s[i];
     progress.value = Math.min(100, (100 * t) / run.duration_s);
     if (over) return; // the run is over: its end stays shown
+    const pulses = readouts.update(cols, i);
+    setStimState(pulses ? "on" : "rest", pulses ? "STIMULATING" : "No pulses now (PW 0)");
+    window.dispatchEvent(new CustomEvent("nmes:run-time", { detail: { runId: run.id, ranS: t } }));
     let what = `${t.toFixed(1)} s of ${run.duration_s} s`;
     if (run.mode === "auto" && cols.step) {
       const step = cols.step[i];
@@ -194,6 +249,7 @@ async function follow(state, title) {
   const ended = new Promise((r) => { resolveEnd = r; });
   const showEnd = (ev) => {
     showRest(null);
+    setStimState("off", "Stimulation off");
     if (!over) {
       over = true;
       stopBtn.hidden = true; // the bridge reported the end (PW 0, stimulator stopped)
@@ -211,6 +267,7 @@ async function follow(state, title) {
     if (over) return;
     const words = (CAUSES[e.stop_cause] || {}).what || "Stopped.";
     status.textContent = `${words} The device has the stop: stimulation off; saving the last samples…`;
+    setStimState("off", "Stimulation off");
     if (!window.__nmesStopShown || window.__nmesStopShown.runId !== run.id) {
       window.__nmesStopShown = { at: Date.now(), runId: run.id, status: "stop_delivered", cause: e.stop_cause || null };
     }

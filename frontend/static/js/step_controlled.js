@@ -1,5 +1,7 @@
-// Controlled runs: confirmation, live plot with STOP, metrics; the empirical comparison;
-// a rest timer between runs; closing the session starts preparing the next one.
+// Controlled runs: the next planned run is the primary action (confirmation, live plot with
+// STOP, metrics); any run can also be started from its own button; a rest timer between runs
+// (its controls only while a rest runs); closing the session (secondary until every planned
+// run is complete) says what is given up and starts preparing the next session.
 import { api, pageData, showError } from "./api.js";
 import { planAndRun, resumeActive, stopWords } from "./runner.js";
 import { bindFeedbackSlots } from "./feedback.js";
@@ -8,6 +10,7 @@ import "./app.js";
 bindFeedbackSlots();
 
 const data = pageData();
+const plan = pageData("plan-data");
 const $ = (id) => document.getElementById(id);
 const REST_KEY = `nmes-rest-until-${data.session_id}`;
 let restTimer = null;
@@ -26,15 +29,16 @@ function tickRest() {
   const left = restLeftS();
   const el = $("rest-timer");
   if (left <= 0) {
-    el.textContent = "Rest over: the next run can start.";
+    el.hidden = true; // rest controls only while a rest runs
     el.classList.remove("active");
     $("skip-rest").hidden = true;
     clearInterval(restTimer);
     restTimer = null;
     return;
   }
-  el.textContent = `Rest: ${fmt(left)} left`;
+  el.textContent = `Rest: ${fmt(left)} left before the next run`;
   el.classList.add("active");
+  el.hidden = false;
   $("skip-rest").hidden = false;
 }
 
@@ -69,28 +73,62 @@ async function afterRun(run) {
   const body = document.querySelector("#controlled-table tbody");
   if (body.rows.length === 1 && body.rows[0].cells.length === 1) body.innerHTML = "";
   body.append(row);
+  if (run.complete) markDone(run.reference, run.gains_source);
   const btn = $(`run-${run.reference}-${run.gains_source}`);
   if (btn && run.complete && !btn.classList.contains("done")) { btn.classList.add("done"); btn.textContent += " ✓"; }
   if (btn && finished && !run.complete) btn.title = `Run ${run.id} was incomplete: click to repeat it`;
 }
 
-for (const btn of document.querySelectorAll(".run-btn")) {
+const planned = () => plan.items.filter((i) => i.available);
+const todo = () => planned().filter((i) => !i.done);
+
+/** A planned run got its complete run: the plan, the count and the next-run button follow. */
+function markDone(reference, source) {
+  const item = plan.items.find((i) => i.reference === reference && i.source === source);
+  if (!item || item.done) return;
+  item.done = true;
+  const li = document.querySelector(`#run-plan li[data-reference="${reference}"][data-source="${source}"]`);
+  if (li) { li.classList.add("done"); li.textContent = `${item.label} ✓`; }
+  $("plan-count").textContent = `${planned().length - todo().length} of ${planned().length} planned runs complete`;
+  const next = todo()[0];
+  const btn = $("run-next");
+  if (next && btn) {
+    btn.dataset.reference = next.reference;
+    btn.dataset.source = next.source;
+    btn.textContent = `Start the next run: ${next.label}`;
+  } else if (btn) {
+    const done = document.createElement("p");
+    done.className = "banner ok";
+    done.id = "plan-done";
+    done.textContent = "Every planned run is complete: close the session when the patient is done.";
+    btn.replaceWith(done);
+    $("close-session").classList.add("primary");
+  }
+}
+
+async function startRun(reference, source) {
+  const body = { kind: "controlled", reference, gains_source: source };
+  if (source === "empirical") body.gains = empiricalGains();
+  const left = restLeftS();
+  const note = left > 0 ? `The rest is not over (${fmt(left)} left).` : "";
+  try {
+    afterRun(await planAndRun(data.session_id, body, { title: `${reference} reference, ${source} gains`, note }));
+  } catch (err) { showError(err); }
+}
+
+for (const btn of document.querySelectorAll(".run-btn, #run-next")) {
   if (!btn.disabled) btn.dataset.runControl = "1";
-  btn.addEventListener("click", async () => {
-    const { reference, source } = btn.dataset;
-    const body = { kind: "controlled", reference, gains_source: source };
-    if (source === "empirical") body.gains = empiricalGains();
-    const left = restLeftS();
-    const note = left > 0 ? `The rest is not over (${fmt(left)} left).` : "";
-    try {
-      afterRun(await planAndRun(data.session_id, body, { title: `${reference} reference, ${source} gains`, note }));
-    } catch (err) { showError(err); }
-  });
+  btn.addEventListener("click", () => startRun(btn.dataset.reference, btn.dataset.source));
 }
 
 $("close-session").addEventListener("click", async () => {
   const btn = $("close-session");
-  if (!window.confirm("Close the session? No further run can be added to it.")) return;
+  const missing = todo().map((i) => i.label);
+  const count = `${planned().length - missing.length} of ${planned().length} planned runs complete.`;
+  const lost = missing.length
+    ? ` Not run yet: ${missing.join("; ")}. Closing gives them up for this session: no run can be added afterwards, and the next session's tuning learns from fewer runs.`
+    : " No run can be added afterwards.";
+  if (!window.confirm(`Close the session? ${count}${lost}`)) return;
   btn.disabled = true;
   try {
     await api("POST", `/api/v1/sessions/${data.session_id}/close`, {});
