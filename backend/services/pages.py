@@ -224,11 +224,11 @@ def _crossing(ordered: Sequence[tuple[float, float]], theta_deg: float) -> float
 
 
 def ran_s(run: Run) -> float:
-    """How long a finished run stimulated (s): its planned duration when complete, else the
-    time it stopped at (0 for a run that never started)."""
-    if run.status not in RUN_FINISHED:
-        return 0.0
-    return float(run.duration_s if run.complete else (run.stop_t_s or 0.0))
+    """How long a finished run ran (s): its planned duration when it completed, else the time
+    it stopped at (0 for a run that is not finished or stopped before it started)."""
+    if run.status == "completed":
+        return float(run.duration_s)
+    return float(run.stop_t_s or 0.0) if run.status in RUN_FINISHED else 0.0
 
 
 def controlled_plan(run_list: Sequence[Run], tuned_refs: set[str]) -> dict[str, Any]:

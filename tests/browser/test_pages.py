@@ -6,6 +6,9 @@ import math
 import re
 from html.parser import HTMLParser
 
+from zoneinfo import ZoneInfo
+
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from backend.models import Job, Run, TherapySession
@@ -475,3 +478,125 @@ def test_the_rho_page_says_which_pw_to_run_when_the_steps_do_not_bracket_an_angl
     assert len(hints(pts((100.0, 2.0), (120.0, 4.0)))) == 2  # neither angle reached yet
     assert hints(pts((100.0, 2.0), (150.0, 12.0), (250.0, 45.0))) == []  # both bracketed
     assert hints(pts((100.0, 2.0), complete=False)) == []  # an early end is no evidence
+
+
+def _run(**kw: object) -> Run:
+    base: dict[str, object] = {"patient_id": 1, "session_id": 1, "kind": "controlled",
+                               "pw_upper_us": 250, "duration_s": 60, "ts_s": 0.005,
+                               "status": "completed"}
+    return Run(**(base | kw))
+
+
+def test_the_controlled_plan_names_the_next_run_and_what_closing_gives_up() -> None:
+    from backend.services.pages import controlled_plan, ran_s
+
+    done = _run(reference="sine", gains_source="tuned", status="stopped", stop_t_s=59.0)
+    short = _run(reference="sine", gains_source="empirical", status="stopped", stop_t_s=12.5)
+    assert done.complete and not short.complete  # 59 s of 60 s counts, 12.5 s does not
+    plan = controlled_plan([done, short], {"sine"})  # no tuned step gains chosen
+    assert [(i["reference"], i["source"], i["done"], i["available"]) for i in plan["items"]] == [
+        ("sine", "tuned", True, True), ("sine", "empirical", False, True),
+        ("step", "tuned", False, False), ("step", "empirical", False, True)]
+    # the incomplete sine run does not count: it is still the next one to do
+    assert plan["next"]["label"] == "sine reference, empirical gains"
+    assert (plan["n_done"], plan["n_planned"]) == (1, 3)
+    assert plan["missing"] == ["sine reference, empirical gains", "step reference, empirical gains"]
+    assert controlled_plan([], {"sine", "step"})["n_planned"] == 4
+    assert ran_s(done) == 59 and ran_s(short) == 12.5
+    assert ran_s(_run(stop_t_s=None)) == 60  # completed: its planned duration
+    assert ran_s(_run(status="running")) == 0
+
+
+def test_the_rho_page_starts_from_last_sessions_values_and_keeps_the_step_pw(
+        world: World, db: Session) -> None:
+    from backend.services.pages import DEFAULT_STEP_PW_US, rho_step_pw_us
+
+    s = db.get(TherapySession, world.ids["session"])
+    rho_run = db.get(Run, world.ids["run"])
+    assert s is not None and rho_run is not None
+    runs.request_stop(db, run=rho_run)
+    sessions.set_rho(db, session=s, rho_min_us=191, rho_max_us=318)
+    db.commit()
+    client = world.client("clinician")
+    first = client.get(f"/sessions/{s.id}")  # session 1 had no earlier session
+    assert client.post(f"/api/v1/sessions/{s.id}/close", json={"abandon": True}).status_code == 200
+    new = client.post(f"/api/v1/patients/{world.ids['patient']}/sessions", json={}).json()
+    setup = {"frequency_hz": 25, "current_ma": 80, "electrode": "50x90 mm",
+             "resting_angle_deg": 0, "device_id": world.ids["device"]}
+    assert client.post(f"/api/v1/sessions/{new['id']}/setup", json=setup).status_code == 200
+    assert client.post(f"/api/v1/sessions/{new['id']}/motor-point",
+                       json={"description": "spot"}).status_code == 200
+    page = client.get(f"/sessions/{new['id']}/rho").text
+    assert "id=\"rho-previous\"" in page and "rho_min 191 µs, rho_max 318 µs" in page
+    assert re.search(r'id="rho_min_us"[^>]*value="191"', page)
+    assert re.search(r'id="rho_max_us"[^>]*value="318"', page)
+    assert re.search(r'id="pw_us"[^>]*value="191"', page)  # the steps start at rho_min
+    assert "<details" in page and first.status_code == 200
+    # after a step the page offers that step's PW again, not the default
+    single = {"mode": "single", "run_id": 7, "pw_us": 220.0}
+    assert rho_step_pw_us([single], None) == 220
+    assert rho_step_pw_us([], {"rho_min_us": 191.4}) == 191
+    assert rho_step_pw_us([], None) == DEFAULT_STEP_PW_US
+
+
+def test_the_history_page_opens_at_the_progress_across_sessions(world: World,
+                                                                db: Session) -> None:
+    import json
+
+    s = db.get(TherapySession, world.ids["session"])
+    rho_run = db.get(Run, world.ids["run"])
+    assert s is not None and rho_run is not None
+    runs.request_stop(db, run=rho_run)
+    sessions.set_rho(db, session=s, rho_min_us=120, rho_max_us=250, pw_upper_us=240)
+    s.comfort_0_10 = 3
+    common = {"patient_id": s.patient_id, "session_id": s.id, "kind": "controlled",
+              "reference": "sine", "pw_upper_us": 240, "duration_s": 60, "ts_s": 0.005,
+              "n_samples": 10, "status": "completed", "alpha1": 1, "alpha2": 2, "ks": 30,
+              "beta": 5}
+    db.add_all([Run(**common, role="tuned", gains_source="tuned",
+                    metrics={"rmse_deg": 4.2, "tec_s": 60.0}),
+                Run(**common, role="empirical", gains_source="empirical",
+                    metrics={"rmse_deg": 6.5, "tec_s": 60.0}),
+                Run(**common | {"status": "stopped", "stop_t_s": 5.0}, role="empirical",
+                    gains_source="empirical", metrics={"rmse_deg": 1.0, "tec_s": 5.0})])
+    db.commit()
+    page = world.client("clinician").get(f"/patients/{world.ids['patient']}/history").text
+    assert page.index('id="progress-chart"') < page.index('id="table-sine"')
+    assert '<details class="fold" id="detail-metrics">' in page  # folded: no "open"
+    progress = json.loads(page.split('id="history-data">')[1].split("</script>")[0])["progress"]
+    assert progress["sessions"] == [f"S{s.number}"]
+    assert progress["dates"] == [s.session_date.isoformat()]
+    assert (progress["rho_min_us"], progress["rho_max_us"], progress["pw_upper_us"]) == (
+        [120], [250], [240])
+    assert progress["current_ma"] == [80] and progress["comfort_0_10"] == [3]
+    # the best counted run of the reference: the stopped 1.0 deg run does not count
+    assert progress["rmse_sine_deg"] == [4.2] and progress["rmse_step_deg"] == [None]
+
+
+def test_a_clinic_sets_its_time_zone_and_its_pages_show_times_in_it(world: World,
+                                                                    db: Session) -> None:
+    import datetime as dt
+
+    from backend.models import AuditEntry, Clinic
+
+    admin, cid = world.client("admin"), world.ids["clinic_a"]
+    bad = admin.patch(f"/api/v1/clinics/{cid}", json={"timezone": "Mars/Olympus"})
+    assert bad.status_code == 422 and "unknown time zone" in bad.text
+    assert world.client("clinic_admin").patch(f"/api/v1/clinics/{cid}",
+                                              json={"timezone": "UTC"}).status_code == 403
+    r = admin.patch(f"/api/v1/clinics/{cid}", json={"timezone": "Europe/Zurich"})
+    assert r.status_code == 200 and r.json()["timezone"] == "Europe/Zurich"
+    clinic = db.get(Clinic, cid)
+    assert clinic is not None
+    db.refresh(clinic)
+    assert clinic.timezone == "Europe/Zurich"
+    entry = db.scalar(select(AuditEntry).where(AuditEntry.resource == "clinic")
+                      .order_by(AuditEntry.id.desc()).limit(1))
+    assert entry is not None and entry.detail == {"timezone": "Europe/Zurich"}
+    page = admin.get("/admin/audit", params={"limit": 1}).text
+    newest = db.scalar(select(AuditEntry).order_by(AuditEntry.id.desc()).limit(1))
+    assert newest is not None
+    local = newest.at.astimezone(ZoneInfo("Europe/Zurich"))
+    assert local.strftime("%Y-%m-%d %H:%M:%S ") + local.tzname() in page
+    assert "When (Europe/Zurich)" in page
+    assert local.utcoffset() != dt.timedelta(0)  # the check means something
