@@ -245,6 +245,25 @@ def controlled_session(stack: Stack, *, code: str = "STOP1",
     return p["id"], sid
 
 
+SHOTS_ENV = "NMES_UI_SCREENSHOTS"
+"""Names the folder of the browser tests' screenshots (else one under pytest's temp dir)."""
+
+
+class Shots:
+    """Numbered full-page screenshots of one test, in ``root / name``."""
+
+    def __init__(self, root: Path, name: str) -> None:
+        self.dir = root / name
+        self.dir.mkdir(parents=True, exist_ok=True)
+        for old in self.dir.glob("*.png"):
+            old.unlink()
+        self.n = 0
+
+    def __call__(self, page: Any, label: str, *, full_page: bool = True) -> None:
+        self.n += 1
+        page.screenshot(path=str(self.dir / f"{self.n:02d}_{label}.png"), full_page=full_page)
+
+
 def launch_browser(playwright: Any) -> Any:
     """Debian's chromium (never a downloaded browser)."""
     return playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)

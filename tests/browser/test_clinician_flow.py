@@ -7,7 +7,6 @@ end of each test) so that a person can look at them; never into the checkout.
 
 from __future__ import annotations
 
-import os
 import re
 from collections.abc import Iterator
 from pathlib import Path
@@ -18,6 +17,7 @@ import pytest
 from tests.browser.stack import (
     FLOW_BRIDGE_ARGS,
     RUN_TIMEOUT_MS,
+    Shots,
     Stack,
     api_client,
     confirm_run,
@@ -32,7 +32,6 @@ from tests.browser.stack import (
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 playwright_api = pytest.importorskip("playwright.sync_api")
-SHOTS_ENV = "NMES_UI_SCREENSHOTS"
 
 
 @pytest.fixture(scope="module")
@@ -48,28 +47,6 @@ def browser(stack: Stack) -> Iterator[Any]:
         b = launch_browser(p)
         yield b
         b.close()
-
-
-@pytest.fixture(scope="session")
-def shots_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Folder of the screenshots: ``$NMES_UI_SCREENSHOTS``, else one under pytest's temp dir."""
-    chosen = os.environ.get(SHOTS_ENV)
-    return Path(chosen) if chosen else tmp_path_factory.mktemp("ui-screenshots")
-
-
-class Shots:
-    """Numbered full-page screenshots of one test, in ``root / name``."""
-
-    def __init__(self, root: Path, name: str) -> None:
-        self.dir = root / name
-        self.dir.mkdir(parents=True, exist_ok=True)
-        for old in self.dir.glob("*.png"):
-            old.unlink()
-        self.n = 0
-
-    def __call__(self, page: Any, label: str, *, full_page: bool = True) -> None:
-        self.n += 1
-        page.screenshot(path=str(self.dir / f"{self.n:02d}_{label}.png"), full_page=full_page)
 
 
 def create_patient(page: Any, shots: Shots, code: str) -> int:
@@ -306,6 +283,12 @@ def test_two_sessions_and_admin_history(stack: Stack, browser: Any, shots_root: 
     admin = new_page(browser)
     login(admin, stack, "admin")
     admin.goto(f"{stack.url}/patients/{patient_id}/history")
+    # the page opens at the patient's progress; the per-session detail is folded
+    admin.wait_for_selector("#progress-chart .main-svg")
+    assert admin.is_hidden("#table-sine")
+    shots(admin, "admin_history_progress", full_page=False)
+    for fold in ("metrics", "bars", "learning", "gains", "models", "runs"):
+        admin.click(f"#detail-{fold} > summary")
     admin.wait_for_selector("#bar-sine .main-svg")
     for ref in ("sine", "step"):  # the gains tried and the learning curve
         admin.wait_for_selector(f"#tried-{ref} .main-svg")

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 import re
 from html.parser import HTMLParser
-
 from zoneinfo import ZoneInfo
 
 from sqlalchemy import select

@@ -123,12 +123,14 @@ for (const btn of document.querySelectorAll(".run-btn, #run-next")) {
 
 $("close-session").addEventListener("click", async () => {
   const btn = $("close-session");
+  // with every planned run complete nothing is given up: the button (then the primary one)
+  // closes at once; before that the confirmation says what closing gives up
   const missing = todo().map((i) => i.label);
-  const count = `${planned().length - missing.length} of ${planned().length} planned runs complete.`;
-  const lost = missing.length
-    ? ` Not run yet: ${missing.join("; ")}. Closing gives them up for this session: no run can be added afterwards, and the next session's tuning learns from fewer runs.`
-    : " No run can be added afterwards.";
-  if (!window.confirm(`Close the session? ${count}${lost}`)) return;
+  if (missing.length) {
+    const count = `${planned().length - missing.length} of ${planned().length} planned runs complete.`;
+    const lost = ` Not run yet: ${missing.join("; ")}. Closing gives them up for this session: no run can be added afterwards, and the next session's tuning learns from fewer runs.`;
+    if (!window.confirm(`Close the session? ${count}${lost}`)) return;
+  }
   btn.disabled = true;
   try {
     await api("POST", `/api/v1/sessions/${data.session_id}/close`, {});
