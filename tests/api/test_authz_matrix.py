@@ -43,6 +43,7 @@ MATRIX: dict[tuple[str, str], frozenset[str]] = {
     ("GET", "/api/v1/auth/me"): ANY,
     ("GET", "/api/v1/clinics"): ADMIN,
     ("POST", "/api/v1/clinics"): PLATFORM,
+    ("PATCH", "/api/v1/clinics/{clinic_id}"): ADMIN_A,
     ("GET", "/api/v1/users"): ADMIN,
     ("POST", "/api/v1/users"): ADMIN,
     ("PATCH", "/api/v1/users/{user_id}"): ADMIN_A,
@@ -130,6 +131,7 @@ BODIES = {
     "/api/v1/device/runs/{run_id}/finish": {"status": "completed", "n_chunks": 1,
                                             "n_samples": 5},
     "/api/v1/auth/login": {"username": "clin_a", "password": PASSWORD},
+    "/api/v1/clinics/{clinic_id}": {"timezone": "Europe/Zurich"},
 }
 
 
@@ -171,7 +173,8 @@ def params(world: World, db: Session) -> dict[str, int]:
     db.commit()
     return {"patient_id": world.ids["patient"], "session_id": s.id, "run_id": world.ids["run"],
             "model_id": mv.id, "tuning_id": tr.id, "job_id": job.id, "user_id": spare_user.id,
-            "device_id": spare_dev.id, "seq": 0, "live_run_id": cancelled.id}
+            "device_id": spare_dev.id, "seq": 0, "live_run_id": cancelled.id,
+            "clinic_id": world.ids["clinic_a"]}
 
 
 def _url(path: str, params: dict[str, int]) -> str:
