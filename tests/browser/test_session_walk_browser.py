@@ -165,7 +165,8 @@ def test_a_later_session_with_four_controlled_runs_in_at_most_20_clicks(
             shots(page, f"controlled_{n}_live", full_page=False)
             wait_run_end(page)
             assert page.inner_text("#stim-words") == "Stimulation off"
-            shots(page, f"controlled_{n}_done_{re.sub(r'\W+', '_', label.split(': ')[-1])}")
+            which = re.sub(r"\W+", "_", label.split(": ")[-1])
+            shots(page, f"controlled_{n}_done_{which}")
             assert page.is_visible("#rest-timer") and page.is_visible("#skip-rest")
         assert "4 of 4 planned runs complete" in page.inner_text("#plan-count")
         assert page.is_visible("#plan-done")
