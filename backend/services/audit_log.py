@@ -149,10 +149,15 @@ def audit_page(db: Session, query: AuditFilter, *, limit: int = PAGE_DEFAULT,
                      newer_after_id=entries[0].id if more_newer else None)
 
 
+POLLED_RESOURCES = frozenset({"job", "job_list", "run", "run_list", "samples", "live"})
+"""What the pages poll while they follow a job or a run (jobs.js, runner.js): consecutive
+reads of one of these by one actor are folded on the audit page."""
+
+
 def fold_repeated_reads(entries: list[AuditEntry]) -> list[dict[str, Any]]:
     """The rows of the audit page: runs of consecutive ``read`` entries of one actor on one
-    resource (a page polling a job or a run: "read job 4" seven times in a row) folded into
-    one row, every other entry a row of its own.
+    polled resource (:data:`POLLED_RESOURCES`; a page following a job: "read job 4" seven
+    times in a row) folded into one row, every other entry a row of its own.
 
     Parameters
     ----------
@@ -168,7 +173,8 @@ def fold_repeated_reads(entries: list[AuditEntry]) -> list[dict[str, Any]]:
     for e in entries:
         last = rows[-1] if rows else None
         key = (e.actor_kind, e.actor_name, e.action, e.resource, e.resource_id, e.patient_id)
-        if last is not None and e.action == "read" and last["key"] == key:
+        if last is not None and e.action == "read" and e.resource in POLLED_RESOURCES \
+                and last["key"] == key:
             last["count"] += 1
             last["first_at"] = e.at
             last["ids"].append(e.id)

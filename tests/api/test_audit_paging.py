@@ -105,8 +105,7 @@ def test_the_audit_page_pages_and_keeps_its_filter(world: World) -> None:
     admin, pid = world.client("admin"), world.ids["patient"]
     page = admin.get("/admin/audit", params={"limit": 5, "patient_id": pid, "action": "read"})
     assert page.status_code == 200
-    # five reads of the same patient by the same clinician in a row: one row, "× 5"
-    assert "5 entries" in page.text and page.text.count("× 5</span>") == 1
+    assert page.text.count("<tr><td>") == 5  # patient reads are not polling: never folded
     older = re.search(r'href="([^"]+)" class="older"', page.text)
     assert older and f"patient_id={pid}" in older.group(1) and "action=read" in older.group(1)
     nxt = admin.get(older.group(1).replace("&amp;", "&"))
@@ -115,23 +114,30 @@ def test_the_audit_page_pages_and_keeps_its_filter(world: World) -> None:
 
 def test_polling_reads_fold_into_one_row_and_details_read_as_words(world: World,
                                                                    db: Session) -> None:
+    from backend.models import Job
     from backend.services.audit_log import fold_repeated_reads
 
     clin, pid = world.client("clinician"), world.ids["patient"]
-    for _ in range(7):  # a page polling the patient
-        assert clin.get(f"/api/v1/patients/{pid}").status_code == 200
+    job = Job(kind="train_model", patient_id=pid, state="running", params={})
+    db.add(job)
+    db.commit()
+    for _ in range(7):  # a page following the job polls it
+        assert clin.get(f"/api/v1/jobs/{job.id}").status_code == 200
     assert clin.patch(f"/api/v1/patients/{pid}", json={"notes": "left knee"}).status_code == 200
-    assert clin.get(f"/api/v1/patients/{pid}").status_code == 200
+    assert clin.get(f"/api/v1/jobs/{job.id}").status_code == 200
+    for _ in range(2):  # reads of a patient are not polling: each stays a row
+        assert clin.get(f"/api/v1/patients/{pid}").status_code == 200
     entries = list(db.scalars(select(AuditEntry).where(AuditEntry.patient_id == pid)
-                              .order_by(AuditEntry.id.desc()).limit(9)))
+                              .order_by(AuditEntry.id.desc()).limit(11)))
     rows = fold_repeated_reads(entries)
-    assert [(r["entry"].action, r["count"]) for r in rows] == [("read", 1), ("update", 1),
-                                                               ("read", 7)]
-    assert rows[2]["ids"] == [e.id for e in entries[2:]]
-    assert rows[2]["first_at"] == entries[-1].at
-    update = rows[1]["detail"]
+    assert [(r["entry"].resource, r["entry"].action, r["count"]) for r in rows] == [
+        ("patient", "read", 1), ("patient", "read", 1), ("job", "read", 1),
+        ("patient", "update", 1), ("job", "read", 7)]
+    assert rows[4]["ids"] == [e.id for e in entries[4:]]
+    assert rows[4]["first_at"] == entries[-1].at
+    update = rows[3]["detail"]
     assert update and all(isinstance(k, str) and isinstance(v, str) for k, v in update)
-    page = world.client("admin").get("/admin/audit", params={"patient_id": pid, "limit": 9})
+    page = world.client("admin").get("/admin/audit", params={"patient_id": pid, "limit": 11})
     assert "× 7</span>" in page.text and "<code>{" not in page.text
 
 
