@@ -5,10 +5,19 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
-from tests.browser.stack import Stack, api_client, launch_browser, login, new_page, running_stack
+from tests.browser.stack import (
+    Shots,
+    Stack,
+    api_client,
+    launch_browser,
+    login,
+    new_page,
+    running_stack,
+)
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 playwright_api = pytest.importorskip("playwright.sync_api")
@@ -20,7 +29,8 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     yield from running_stack(tmp_path_factory, "audit-stack")
 
 
-def test_the_audit_log_pages_and_filters(stack: Stack) -> None:
+def test_the_audit_log_pages_and_filters(stack: Stack, shots_root: Path) -> None:
+    shots = Shots(shots_root, "audit")
     c = api_client(stack, "clin_a")
     pid = c.post("/api/v1/patients", json={"code": "AUD1", "condition": "healthy"}).json()["id"]
     for _ in range(130):  # 130 reads of the patient by clin_a, besides logins and the create
@@ -31,6 +41,7 @@ def test_the_audit_log_pages_and_filters(stack: Stack) -> None:
         login(page, stack, "admin")
         page.goto(f"{stack.url}/admin/audit")
         rows = page.locator("#audit-table tbody tr")
+        shots(page, "audit_newest")
         assert rows.count() == 50  # one page, not the whole log
         height = page.evaluate("document.documentElement.scrollHeight")
         assert height < 5000, height
@@ -44,6 +55,7 @@ def test_the_audit_log_pages_and_filters(stack: Stack) -> None:
         page.fill("#a-limit", "40")
         page.click("#audit-filter button[type=submit]")
         page.wait_for_url(re.compile(r".*actor=CLIN_A.*"))
+        shots(page, "audit_filtered")
         assert rows.count() == 40
         first_ids = [int(x) for x in page.locator("#audit-table tbody tr td:first-child")
                      .all_inner_texts()]
