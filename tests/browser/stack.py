@@ -218,9 +218,10 @@ def confirm_run(page: Any) -> None:
     page.wait_for_selector("#stop-button", state="visible")
 
 
-def controlled_session(stack: Stack, *, code: str = "STOP1",
-                       condition: str = "sci") -> tuple[int, int]:
-    """A patient whose session is at the controlled step (set up through the API, quickly)."""
+def controlled_session(stack: Stack, *, code: str = "STOP1", condition: str = "sci",
+                       pw_upper_us: float | None = None) -> tuple[int, int]:
+    """A patient whose session is at the controlled step (set up through the API, quickly;
+    ``pw_upper_us``: the session's PW bound, default rho_max)."""
     c = api_client(stack, "clin_a")
     p = c.post("/api/v1/patients", json={"code": code, "condition": condition}).json()
     s = c.post(f"/api/v1/patients/{p['id']}/sessions", json={}).json()
@@ -230,8 +231,10 @@ def controlled_session(stack: Stack, *, code: str = "STOP1",
     ).raise_for_status()
     c.post(f"/api/v1/sessions/{sid}/motor-point",
            json={"description": "test spot"}).raise_for_status()
-    c.post(f"/api/v1/sessions/{sid}/rho", json={"rho_min_us": 190, "rho_max_us": 330}
-           ).raise_for_status()
+    rho: dict[str, float] = {"rho_min_us": 190, "rho_max_us": 330}
+    if pw_upper_us is not None:
+        rho["pw_upper_us"] = pw_upper_us
+    c.post(f"/api/v1/sessions/{sid}/rho", json=rho).raise_for_status()
     run = c.post(f"/api/v1/sessions/{sid}/runs",
                  json={"kind": "identification", "duration_s": 5, "seed": 1}).json()
     c.post(f"/api/v1/runs/{run['id']}/confirm").raise_for_status()

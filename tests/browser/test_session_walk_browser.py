@@ -218,3 +218,30 @@ def test_closing_early_says_how_many_planned_runs_are_complete_and_what_is_lost(
             "state"] == "controlled"
         assert not page.js_errors, page.js_errors
         browser.close()
+
+
+def test_a_pw_held_at_its_bound_for_seconds_is_flagged_as_fatigue(stack: Stack,
+                                                                   shots_root: Path) -> None:
+    """A bound just above rho_min: the controller rides it from the start of a sine run, and
+    the live panel says so once it has held there for 3 s."""
+    from tests.browser.stack import confirm_run, controlled_session
+
+    _, sid = controlled_session(stack, code="FAT1", pw_upper_us=200)
+    shots = Shots(shots_root, "fatigue")
+    with playwright_api.sync_playwright() as pw:
+        browser = launch_browser(pw)
+        page = new_page(browser)
+        login(page, stack, "clin_a")
+        page.goto(f"{stack.url}/sessions/{sid}")
+        page.wait_for_url(re.compile(r".*/controlled$"))
+        page.click("#run-next")
+        confirm_run(page)
+        assert page.is_hidden("#near-bound")
+        page.wait_for_selector("#near-bound", state="visible", timeout=30_000)
+        text = page.inner_text("#near-bound")
+        assert "bound (200 µs)" in text and "fatigue" in text, text
+        shots(page, "pw_at_bound", full_page=False)
+        page.click("#stop-button")
+        wait_run_end(page)
+        assert not page.js_errors, page.js_errors
+        browser.close()

@@ -158,6 +158,8 @@ class Readouts {
     this.bound = run.pw_upper_us;
     this.nearSince = null;
     this.reference = run.kind === "controlled";
+    // only the controller rides the bound; an open-loop step at a chosen PW sits there by plan
+    this.watchBound = run.kind === "controlled";
     if (!$("readouts")) return;
     document.querySelectorAll("#readouts .ro-ref").forEach((el) => { el.hidden = !this.reference; });
     $("ro-bound").textContent = Math.round(this.bound);
@@ -175,7 +177,7 @@ class Readouts {
       $("ro-ref").textContent = ref.toFixed(1);
       $("ro-error").textContent = (ref - angle).toFixed(1);
     }
-    if (pw >= NEAR_FRACTION * this.bound) {
+    if (this.watchBound && pw >= NEAR_FRACTION * this.bound) {
       if (this.nearSince === null) this.nearSince = t;
     } else this.nearSince = null;
     const held = this.nearSince === null ? 0 : t - this.nearSince;
