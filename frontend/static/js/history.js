@@ -106,7 +106,8 @@ function progress(id) {
     yaxis: { title: { text: AXES.pw }, domain: [0.70, 1], rangemode: "tozero" },
     yaxis2: { title: { text: AXES.rmse }, domain: [0.37, 0.63], rangemode: "tozero" },
     yaxis3: { title: { text: "current (mA)" }, domain: [0, 0.30], rangemode: "tozero" },
-    yaxis4: { title: { text: "comfort / pain (0–10)" }, overlaying: "y3", side: "right", range: [0, 10.5] },
+    yaxis4: { title: { text: "comfort / pain (0–10)" }, overlaying: "y3", side: "right", range: [0, 10.5],
+              tickmode: "array", tickvals: [0, 2, 4, 6, 8, 10], showgrid: false },
   }, CONFIG);
 }
 
