@@ -90,3 +90,19 @@ def test_pages_and_docs_run_under_the_csp(stack: Stack, browser: Any) -> None:
         assert set(hosts) == {"127.0.0.1"}, hosts  # no CDN
     finally:
         ctx.close()
+
+
+def test_a_wrong_password_says_so(stack: Stack, browser: Any) -> None:
+    """Issue 30: it read "You are not logged in (or the session expired)"."""
+    ctx, page, _, _ = _page(browser)
+    try:
+        page.goto(f"{stack.url}/login")
+        page.get_by_label("User name").fill("clin_a")
+        page.get_by_label("Password").fill("not-the-password")
+        page.keyboard.press("Enter")
+        page.wait_for_selector("#flash:not([hidden])", timeout=15_000)
+        text = page.inner_text("#flash")
+        assert "Wrong user name or password" in text and "not logged in" not in text, text
+        assert page.url.endswith("/login")
+    finally:
+        ctx.close()
