@@ -49,6 +49,10 @@ ONE_ACTIVE_RUN_WHERE = f"status IN ({', '.join(repr(s) for s in RUN_ACTIVE)})"
 0004 writes the same condition)."""
 
 
+DEFAULT_TIMEZONE = "UTC"
+"""A clinic's time zone until an admin sets it (IANA name)."""
+
+
 def utcnow() -> dt.datetime:
     """The current time, timezone-aware UTC."""
     return dt.datetime.now(dt.UTC)
@@ -97,6 +101,9 @@ class Clinic(Base):
         server_default=str(int(paper.REST_BETWEEN_RUNS_S)))
     """The rest the server enforces between a stimulating run's end and the next
     identification or controlled run of a session (SPEC 2, step 7; the paper's 3 min)."""
+    timezone: Mapped[str] = mapped_column(String(64), default=DEFAULT_TIMEZONE,
+                                          server_default=DEFAULT_TIMEZONE)
+    """The IANA time zone the clinic's pages show times in (migration 0012)."""
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 

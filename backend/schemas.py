@@ -5,10 +5,20 @@ from __future__ import annotations
 import datetime as dt
 import re
 from typing import Annotated, Any, Literal
+from zoneinfo import available_timezones
 
 from fastapi import Path
-from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, computed_field
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    computed_field,
+    model_validator,
+)
 
+from backend.models import DEFAULT_TIMEZONE
 from backend.services.recording_store import MAX_CHUNK_SAMPLES, MAX_CHUNKS
 from backend.services.run_text import stall_text, timing_flag
 from nmes.control import STIMULATOR_PW_LIMIT_US
@@ -89,17 +99,38 @@ RestS = Annotated[float, NUMBER, Field(ge=0, le=3600, allow_inf_nan=False)]
 """The clinic's rest between runs (s): 0 (none) to one hour."""
 
 
+def _known_timezone(value: str) -> str:
+    if value not in available_timezones():
+        raise ValueError(f"unknown time zone {value!r} (an IANA name such as Europe/Zurich)")
+    return value
+
+
+TimeZoneName = Annotated[str, Field(min_length=1, max_length=64),
+                         AfterValidator(_known_timezone)]
+"""An IANA time zone name (``Europe/Zurich``, ``UTC``)."""
+
+
 class ClinicIn(BaseModel):
     """A new clinic (its rest between runs defaults to ``NMES_REST_BETWEEN_RUNS_S``)."""
 
     name: Name
+    timezone: TimeZoneName = DEFAULT_TIMEZONE
     rest_between_runs_s: RestS | None = None
 
 
 class ClinicPatch(BaseModel):
-    """A clinic's settings."""
+    """What an admin changes of a clinic (at least one field)."""
 
-    rest_between_runs_s: RestS
+    model_config = ConfigDict(extra="forbid")
+
+    timezone: TimeZoneName | None = None
+    rest_between_runs_s: RestS | None = None
+
+    @model_validator(mode="after")
+    def _something(self) -> ClinicPatch:
+        if self.timezone is None and self.rest_between_runs_s is None:
+            raise ValueError("give timezone or rest_between_runs_s")
+        return self
 
 
 class ClinicOut(Orm):
@@ -108,6 +139,7 @@ class ClinicOut(Orm):
     id: int
     name: str
     rest_between_runs_s: float
+    timezone: str
     created_at: dt.datetime
 
 

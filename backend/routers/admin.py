@@ -49,23 +49,26 @@ def list_clinics(principal: AdminPrincipal, db: DbSession) -> list[Clinic]:
 @router.post("/clinics", response_model=ClinicOut, status_code=201)
 def create_clinic(body: ClinicIn, principal: PlatformPrincipal, db: DbSession) -> Clinic:
     """Add a clinic (platform admins)."""
-    clinic = accounts.create_clinic(db, name=body.name,
+    clinic = accounts.create_clinic(db, name=body.name, timezone=body.timezone,
                                     rest_between_runs_s=body.rest_between_runs_s)
     audit_event(db, principal, "create", "clinic", clinic.id, name=clinic.name,
-                rest_between_runs_s=clinic.rest_between_runs_s)
+                timezone=clinic.timezone, rest_between_runs_s=clinic.rest_between_runs_s)
     return clinic
 
 
 @router.patch("/clinics/{clinic_id}", response_model=ClinicOut)
 def update_clinic(clinic_id: PathId, body: ClinicPatch, principal: AdminPrincipal,
                   request: Request, db: DbSession) -> Clinic:
-    """Change a clinic's settings (its admins and platform admins; audited)."""
+    """Change a clinic's settings: its time zone, its rest between runs (its admins and
+    platform admins; each change audited with the old and the new value)."""
     authorize_audited(db, request, principal, Perm.ADMIN, clinic_id=clinic_id,
                       what=f"clinic {clinic_id}")
-    old = accounts.get_clinic(db, clinic_id=clinic_id).rest_between_runs_s
-    clinic = accounts.update_clinic(db, clinic_id=clinic_id, **body.model_dump())
+    before = accounts.get_clinic(db, clinic_id=clinic_id)
+    old = {"timezone": before.timezone, "rest_between_runs_s": before.rest_between_runs_s}
+    changes = body.model_dump(exclude_none=True)
+    clinic = accounts.update_clinic(db, clinic_id=clinic_id, **changes)
     audit_event(db, principal, "update", "clinic", clinic.id, name=clinic.name,
-                rest_between_runs_s={"old": old, "new": clinic.rest_between_runs_s})
+                **{k: {"old": old[k], "new": v} for k, v in changes.items()})
     return clinic
 
 

@@ -23,7 +23,7 @@ from backend.errors import (
     ThrottledError,
     UnauthenticatedError,
 )
-from backend.models import Clinic, Device, User, WebSession, utcnow
+from backend.models import DEFAULT_TIMEZONE, Clinic, Device, User, WebSession, utcnow
 from backend.services import throttle
 from backend.settings import Settings
 
@@ -43,18 +43,38 @@ def _dummy_hash() -> str:
     return password_hasher().hash(secrets.token_urlsafe(16))
 
 
-def create_clinic(db: Session, *, name: str, rest_between_runs_s: float | None = None) -> Clinic:
-    """Add a clinic; 409 if the name is taken.
-
-    ``rest_between_runs_s`` defaults to ``NMES_REST_BETWEEN_RUNS_S`` (the protocol's 3 min).
-    """
+def create_clinic(db: Session, *, name: str, timezone: str = DEFAULT_TIMEZONE,
+                  rest_between_runs_s: float | None = None) -> Clinic:
+    """Add a clinic (its pages show times in ``timezone``, an IANA name; its rest between
+    runs defaults to ``NMES_REST_BETWEEN_RUNS_S``, the protocol's 3 min); 409 if the name is
+    taken."""
     if db.scalar(select(Clinic).where(Clinic.name == name)):
         raise ConflictError(f"a clinic named {name!r} exists")
     rest = Settings().rest_between_runs_s if rest_between_runs_s is None else rest_between_runs_s
-    clinic = Clinic(name=name, rest_between_runs_s=float(rest))
+    clinic = Clinic(name=name, timezone=timezone, rest_between_runs_s=float(rest))
     db.add(clinic)
     db.flush()
     return clinic
+
+
+def update_clinic(db: Session, *, clinic_id: int, timezone: str | None = None,
+                  rest_between_runs_s: float | None = None) -> Clinic:
+    """Change a clinic's settings (those given): the time zone its pages show times in (an
+    IANA name, checked by the API's schema) and its rest between runs (s); 404 for an
+    unknown clinic."""
+    clinic = get_or_404(db, Clinic, clinic_id, "clinic")
+    if timezone is not None:
+        clinic.timezone = timezone
+    if rest_between_runs_s is not None:
+        clinic.rest_between_runs_s = float(rest_between_runs_s)
+    db.flush()
+    return clinic
+
+
+def clinic_timezone(db: Session, *, clinic_id: int | None) -> str:
+    """The IANA time zone of clinic ``clinic_id`` (:data:`DEFAULT_TIMEZONE` for none)."""
+    clinic = db.get(Clinic, clinic_id) if clinic_id is not None else None
+    return clinic.timezone if clinic is not None else DEFAULT_TIMEZONE
 
 
 def list_clinics(db: Session, *, clinic_id: int | None = None) -> list[Clinic]:
@@ -97,14 +117,6 @@ def create_user(
     db.add(user)
     db.flush()
     return user
-
-
-def update_clinic(db: Session, *, clinic_id: int, rest_between_runs_s: float) -> Clinic:
-    """Change a clinic's settings (404 if there is no such clinic)."""
-    clinic = get_clinic(db, clinic_id=clinic_id)
-    clinic.rest_between_runs_s = float(rest_between_runs_s)
-    db.flush()
-    return clinic
 
 
 def get_user(db: Session, *, user_id: int) -> User:

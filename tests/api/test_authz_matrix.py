@@ -131,7 +131,7 @@ BODIES = {
     "/api/v1/device/runs/{run_id}/finish": {"status": "completed", "n_chunks": 1,
                                             "n_samples": 5},
     "/api/v1/auth/login": {"username": "clin_a", "password": PASSWORD},
-    "/api/v1/clinics/{clinic_id}": {"rest_between_runs_s": 0},
+    "/api/v1/clinics/{clinic_id}": {"timezone": "Europe/Zurich"},
 }
 
 

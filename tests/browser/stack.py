@@ -218,9 +218,10 @@ def confirm_run(page: Any) -> None:
     page.wait_for_selector("#stop-button", state="visible")
 
 
-def controlled_session(stack: Stack, *, code: str = "STOP1",
-                       condition: str = "sci") -> tuple[int, int]:
-    """A patient whose session is at the controlled step (set up through the API, quickly)."""
+def controlled_session(stack: Stack, *, code: str = "STOP1", condition: str = "sci",
+                       pw_upper_us: float | None = None) -> tuple[int, int]:
+    """A patient whose session is at the controlled step (set up through the API, quickly;
+    ``pw_upper_us``: the session's PW bound, default rho_max)."""
     c = api_client(stack, "clin_a")
     p = c.post("/api/v1/patients", json={"code": code, "condition": condition}).json()
     s = c.post(f"/api/v1/patients/{p['id']}/sessions", json={}).json()
@@ -230,8 +231,10 @@ def controlled_session(stack: Stack, *, code: str = "STOP1",
     ).raise_for_status()
     c.post(f"/api/v1/sessions/{sid}/motor-point",
            json={"description": "test spot"}).raise_for_status()
-    c.post(f"/api/v1/sessions/{sid}/rho", json={"rho_min_us": 190, "rho_max_us": 330}
-           ).raise_for_status()
+    rho: dict[str, float] = {"rho_min_us": 190, "rho_max_us": 330}
+    if pw_upper_us is not None:
+        rho["pw_upper_us"] = pw_upper_us
+    c.post(f"/api/v1/sessions/{sid}/rho", json=rho).raise_for_status()
     run = c.post(f"/api/v1/sessions/{sid}/runs",
                  json={"kind": "identification", "duration_s": 5, "seed": 1}).json()
     c.post(f"/api/v1/runs/{run['id']}/confirm").raise_for_status()
@@ -243,6 +246,25 @@ def controlled_session(stack: Stack, *, code: str = "STOP1",
     c.post(f"/api/v1/sessions/{sid}/tuning/complete",
            json={"allow_without_tuned_gains": True}).raise_for_status()
     return p["id"], sid
+
+
+SHOTS_ENV = "NMES_UI_SCREENSHOTS"
+"""Names the folder of the browser tests' screenshots (else one under pytest's temp dir)."""
+
+
+class Shots:
+    """Numbered full-page screenshots of one test, in ``root / name``."""
+
+    def __init__(self, root: Path, name: str) -> None:
+        self.dir = root / name
+        self.dir.mkdir(parents=True, exist_ok=True)
+        for old in self.dir.glob("*.png"):
+            old.unlink()
+        self.n = 0
+
+    def __call__(self, page: Any, label: str, *, full_page: bool = True) -> None:
+        self.n += 1
+        page.screenshot(path=str(self.dir / f"{self.n:02d}_{label}.png"), full_page=full_page)
 
 
 def launch_browser(playwright: Any) -> Any:
