@@ -102,7 +102,10 @@ search rests between its own steps on the bridge; a single rho step is 4 s)."""
 def rest_left_s(db: Session, *, session: TherapySession,
                 now: dt.datetime | None = None) -> tuple[float, Run | None]:
     """Seconds of the clinic's rest still to pass before the session's next identification or
-    controlled run (0 when rested), and the run that stimulated last (None if none did)."""
+    controlled run (0 when rested), and the run that stimulated last (None if none did).
+
+    The rest follows the stimulation the muscle had: the clinic's whole rest after a run that
+    ran its planned duration, that share of it after one that ended early."""
     last = db.scalars(select(Run).where(
         Run.session_id == session.id, Run.status.in_(RUN_FINISHED), Run.n_samples > 0)
         .order_by(Run.id.desc()).limit(1)).first()
@@ -111,7 +114,8 @@ def rest_left_s(db: Session, *, session: TherapySession,
     ended = last.ended_at or last.finished_at
     if ended is None:
         return 0.0, last
-    rest_s = clinic_rest_s(db, session)
+    ran_s = min(float(last.duration_s), float(last.n_samples) * float(last.ts_s))
+    rest_s = clinic_rest_s(db, session) * min(1.0, ran_s / float(last.duration_s))
     passed_s = ((now or utcnow()) - ended).total_seconds()
     return max(0.0, rest_s - passed_s), last
 
@@ -134,7 +138,8 @@ def _require_rest(db: Session, session: TherapySession, kind: str, override: Any
     reason = override.strip() if isinstance(override, str) else ""
     if not reason:
         raise ConflictError(
-            f"the patient rests {rest_s:.0f} s between runs: {left_s:.0f} s left since run "
+            f"the patient rests {rest_s:.0f} s between runs (that share of it after a run "
+            f"that ended early): {left_s:.0f} s left since run "
             f"{last.id} ended; plan the {kind} run then, or give rest_override_reason to start "
             "sooner", rest_left_s=round(left_s, 1), rest_s=rest_s, last_run_id=last.id)
     audit.record(db, actor=actor or SYSTEM_ACTOR, action="override_rest",

@@ -30,12 +30,13 @@ def test_a_run_waits_for_the_clinics_rest_and_an_override_is_audited(world: Worl
     clin = world.client("clinician")
     base = _to_identification(world)
     guide = clin.get(base).json()["guide"]
-    assert guide["rest"]["rest_s"] == 180.0 and 170.0 < guide["rest"]["rest_left_s"] <= 180.0
+    # the rho step ran 150 samples of 0.02 s, 3 s of its 4 s: three quarters of the rest
+    assert guide["rest"]["rest_s"] == 180.0 and 125.0 < guide["rest"]["rest_left_s"] <= 135.0
     r = clin.post(f"{base}/runs", json={"kind": "identification", "seed": 7})
     assert r.status_code == 409, r.text
     body = r.json()
     assert "rests 180 s between runs" in body["detail"] and "rest_override_reason" in body["detail"]
-    assert 170.0 < body["rest_left_s"] <= 180.0 and body["last_run_id"] == world.ids["run"]
+    assert 125.0 < body["rest_left_s"] <= 135.0 and body["last_run_id"] == world.ids["run"]
     assert clin.get(f"{base}/runs").json()[-1]["id"] == world.ids["run"]  # nothing planned
     r = clin.post(f"{base}/runs", json={"kind": "identification", "seed": 7,
                                         "rest_override_reason": ""})

@@ -311,6 +311,10 @@ async function follow(state, title) {
 }
 
 /** Plan, confirm and watch one run; clicks while one is in progress are ignored. */
+let restOverride = null;
+/** The clinician ended the rest early, saying why: the next plan carries the reason (audited). */
+export function setRestOverride(reason) { restOverride = reason || null; }
+
 export async function planAndRun(sessionId, body, { title, note } = {}) {
   if (planning || current) return null;
   planning = true;
@@ -318,7 +322,18 @@ export async function planAndRun(sessionId, body, { title, note } = {}) {
   try {
     let run;
     try {
-      run = await api("POST", `/api/v1/sessions/${sessionId}/runs`, body);
+      const plan = restOverride ? { ...body, rest_override_reason: restOverride } : body;
+      try {
+        run = await api("POST", `/api/v1/sessions/${sessionId}/runs`, plan);
+      } catch (err) {
+        // the server holds the run until the clinic's rest has passed: start it anyway only
+        // with the clinician's reason (the server audits it)
+        if (err.status !== 409 || !err.data || err.data.rest_left_s === undefined) throw err;
+        const reason = window.prompt(`${err.message}\n\nTo start it now, say why (recorded in the audit log):`);
+        if (!reason || !reason.trim()) return null;
+        run = await api("POST", `/api/v1/sessions/${sessionId}/runs`, { ...body, rest_override_reason: reason.trim() });
+      }
+      restOverride = null;
     } catch (err) {
       if (err.status === 409 && err.data && err.data.run_id) {
         const other = await api("GET", `/api/v1/runs/${err.data.run_id}`);

@@ -3,7 +3,7 @@
 // (its controls only while a rest runs); closing the session (secondary until every planned
 // run is complete) says what is given up and starts preparing the next session.
 import { api, pageData, showError } from "./api.js";
-import { planAndRun, resumeActive, stopWords } from "./runner.js";
+import { planAndRun, resumeActive, setRestOverride, stopWords } from "./runner.js";
 import { bindFeedbackSlots } from "./feedback.js";
 import "./app.js";
 
@@ -48,7 +48,14 @@ function startRest(seconds) {
   tickRest();
 }
 
-$("skip-rest").addEventListener("click", () => { sessionStorage.removeItem(REST_KEY); tickRest(); });
+// the rest is the server's (it refuses a run until it has passed): ending it early needs a reason
+$("skip-rest").addEventListener("click", () => {
+  const reason = window.prompt("End the rest now? Say why (recorded in the audit log):");
+  if (!reason || !reason.trim()) return;
+  setRestOverride(reason.trim());
+  sessionStorage.removeItem(REST_KEY);
+  tickRest();
+});
 
 function empiricalGains() {
   const g = {};
@@ -62,7 +69,7 @@ async function afterRun(run) {
   // the rest follows the stimulation the muscle had: the full rest after a complete run, a
   // share of it after a run that ended early (none after a run stopped at once)
   const ranS = run.complete ? run.duration_s : Number(run.stop_t_s || 0);
-  if (finished && ranS > 0) startRest(Math.round(data.rest_s * Math.min(1, ranS / run.duration_s)));
+  if (finished && ranS > 0) startRest(Math.round(data.rest.rest_s * Math.min(1, ranS / run.duration_s)));
   // the server-rendered table and the ✓ marks follow on the next load
   const row = document.createElement("tr");
   if (finished && !run.complete) row.className = "incomplete";
@@ -145,6 +152,8 @@ $("close-session").addEventListener("click", async () => {
 });
 
 window.addEventListener("load", () => {
-  if (restLeftS() > 0) startRest(restLeftS());
+  // the server's count of the rest left (the clinic's rest since the last run) is the truth
+  if (data.rest.rest_left_s > 0) startRest(data.rest.rest_left_s);
+  else sessionStorage.removeItem(REST_KEY);
   resumeActive(data, "controlled run").then(afterRun).catch(showError);
 });
