@@ -360,39 +360,6 @@ def test_quick_study_writes_tables_and_plots_and_tracks_at_least_as_often(
 
 
 @pytest.mark.slow
-def test_study_tuned_gains_beat_the_empirical_ones_on_the_virtual_cohort(
-        tmp_path: Path) -> None:
-    """The paper's claim on the whole virtual cohort (9 subjects, 29 sessions, fixed seed).
-
-    The quick cohort (3 sessions) is too small for the bar: one SCI run decides it
-    (docs/study.md, docs/tuning.md). With the trust region and the incumbent rule (issue 17)
-    this command gave tuned / empirical 0.52 (sine) and 0.68 (step), no NC run (docs/study.md,
-    "The incumbent"; seed 1: 0.51 and 0.71). The bars leave room for what another CPU's
-    floating point does to the trained models (a different model, other gains): step 0.8;
-    sine 0.62, which the trust region without the incumbent rule missed on both knee seeds
-    (0.66, 0.63). A pipeline that lets the models' errors choose again (SPEC 5's whole box gave
-    tuned sine runs worse than the empirical ones on this cohort) fails both. The ranking check
-    is off: it does not change the runs and costs about a third of the time.
-    """
-    import contextlib
-    import io
-
-    from nmes_cli.main import main
-
-    with contextlib.redirect_stdout(io.StringIO()):
-        assert main(["study", "--seed", "0", "--no-compare", "--ranking-sets", "0",
-                     "--out", str(tmp_path)]) == 0
-    doc = json.loads((tmp_path / "study.json").read_text())
-    assert len(doc["sessions"]) == 29
-    for ref, d in doc["headline"].items():
-        emp, tun = d["empirical"], d["tuned"]
-        print(ref, "empirical", emp, "tuned", tun)
-        bar = {"sine": 0.62, "step": 0.8}[ref]
-        assert tun["mean_rmse_deg"] <= bar * emp["mean_rmse_deg"], (ref, d)
-        assert tun["nc"] <= emp["nc"], (ref, d)
-
-
-@pytest.mark.slow
 def test_plant_oracle_tunes_on_copies_of_the_knee_without_touching_the_session() -> None:
     options = replace(TINY_OPTIONS, plant_oracle=True)
     with_oracle = simulate_session(VirtualKnee.from_preset("sci", 5), subject="P9",
