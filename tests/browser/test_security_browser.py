@@ -68,6 +68,7 @@ def test_login_goes_to_a_page_of_this_origin(stack: Stack, browser: Any) -> None
     try:
         _log_in(page, stack, "/patients/new")
         page.wait_for_url(f"{stack.url}/patients/new", timeout=15_000)
+        assert page.url == f"{stack.url}/patients/new"
     finally:
         ctx.close()
 

@@ -19,7 +19,7 @@ import pytest
 from backend.auth import CSRF_COOKIE
 from nmes.protocols import RhoSearch
 from nmes.study.cohort import clinician_upper_bound_us, empirical_gains
-from tests.browser.stack import FLOW_BRIDGE_ARGS, PASSWORD, Stack, has_worker_command
+from tests.browser.stack import FLOW_BRIDGE_ARGS, PASSWORD, Stack
 
 pytestmark = pytest.mark.slow
 RUN_TIMEOUT_S = 120.0
@@ -37,8 +37,6 @@ CONTROLLED_PLAN = [("sine", "tuned"), ("sine", "empirical"), ("step", "tuned"),
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     """Server + worker + simulated SCI bridge on a fresh database."""
-    if not has_worker_command():
-        pytest.skip("this build has no `nmes worker`")
     st = Stack(tmp_path_factory.mktemp("e2e-stack"))
     st.migrate_and_seed()
     st.start_server()
@@ -194,7 +192,8 @@ def test_first_session_of_a_virtual_sci_patient(stack: Stack) -> None:
             assert 0 <= m["tec_s"] <= m["duration_s"] + 1e-6 and m["rmse_deg"] >= 0, m
         if r["reference"] == "step" and m["tec_s"] is not None:
             mean_deg, std_deg = m["avstd_op_deg"]
-            assert std_deg >= 0 and -90 <= mean_deg <= 180, m
+            # a spread of angles in the knee's range (180 deg at most) is at most 90 deg
+            assert 0 <= std_deg <= 90 and -90 <= mean_deg <= 180, m
         elif r["reference"] == "sine":
             assert m["avstd_op_deg"] is None, m
         print(f"run {r['id']} {r['reference']}/{r['gains_source']} {r['status']}: "

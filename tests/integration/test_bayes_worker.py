@@ -79,7 +79,14 @@ def test_next_session_job_proposes_from_the_patients_runs_and_the_clinics(stack:
             best = bay["model_best"]
             assert best["gains"] == t.candidates[0]["gains"]
             lo, hi = best["rmse_interval_deg"]
-            assert lo <= best["expected_rmse_deg"] <= hi and best["runs_near"] >= 0
+            assert lo <= best["expected_rmse_deg"] <= hi
+            # runs_near counts the runs the proposal rests on (the ignored ones left out)
+            # within the trust radius of the model's best gains
+            radius = bay["proposal"]["settings"]["trust_radius"]
+            g_best = np.array([best["gains"][k] for k in ("alpha1", "alpha2", "ks", "beta")])
+            dist = np.max(np.abs(scale(ran, SPEC_BOX) - scale(g_best, SPEC_BOX)), axis=1)
+            near = int(np.sum(dist <= radius + 1e-12))
+            assert near - bay["own_ignored"] <= best["runs_near"] <= near, (best, near)
             # the clinician can choose it like any candidate
             chosen = modeling.choose_gains(db, tuning=t, user_id=clinician_id, candidate_index=i)
             assert chosen.chosen_gains == cand["gains"]

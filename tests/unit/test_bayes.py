@@ -97,8 +97,9 @@ def test_proposals_never_leave_the_trust_region_of_safe_runs():
         patient = Patient(sat_from=0.6, seed=trial)
         obs = [patient.run(unscale(rng.random(4), BOX)[0], 0) for _ in range(5)]
         safe = scale(np.array([o.gains for o in obs if o.safe(safety)]), BOX)
-        if safe.shape[0] == 0:
-            continue
+        # every trial has a safe run to centre the region on (1-5 of the 5 with these seeds):
+        # a trial without one would check nothing
+        assert safe.shape[0] > 0, trial
         # the model's best candidates far away must not be taken either
         p = propose(obs, biased_prior(z_model=rng.random(4)), session_index=1, seed=trial,
                     model_candidates=unscale(rng.random((5, 4)), BOX))
@@ -240,7 +241,13 @@ def test_an_ensemble_prior_reports_the_members_spread():
                         duration_s=10.0)
     out = prior(np.array([[1.0, 2.0, 20.0, 3.0], [3.0, 4.0, 30.0, 5.0]]))
     assert out.rmse_log_sd is not None and out.rmse_log_sd.shape == (2,)
-    assert np.all(out.rmse_log_sd >= 0) and np.any(out.rmse_log_sd > 0)
-    single = model_prior(members[0], "sine", "healthy", pw0_us=100.0, pw_upper_us=250.0,
-                         duration_s=10.0)(np.array([[1.0, 2.0, 20.0, 3.0]]))
-    assert single.rmse_log_sd is None
+    # the spread is the members' own: each member alone gives its RMSE, and the ensemble's
+    # prior is their geometric mean with the standard deviation of their log RMSE
+    gains = np.array([[1.0, 2.0, 20.0, 3.0], [3.0, 4.0, 30.0, 5.0]])
+    alone = [model_prior(m, "sine", "healthy", pw0_us=100.0, pw_upper_us=250.0,
+                         duration_s=10.0)(gains) for m in members]
+    assert all(a.rmse_log_sd is None for a in alone)
+    log_rmse = np.log([a.rmse_deg for a in alone])
+    np.testing.assert_allclose(out.rmse_log_sd, log_rmse.std(axis=0), rtol=1e-9)
+    np.testing.assert_allclose(out.rmse_deg, np.exp(log_rmse.mean(axis=0)), rtol=1e-9)
+    assert np.all(out.rmse_log_sd > 0)  # three differently seeded members disagree

@@ -30,6 +30,7 @@ def test_ranking_check_runs_on_copies_and_is_reported() -> None:
                              seed=5, options=TINY_OPTIONS)
     assert plain.ranking is None and checked.ranking is not None
     assert set(checked.ranking) == {"sine", "step"}
+    finite_rankings = 0
     for ref, check in checked.ranking.items():
         np.testing.assert_array_equal(checked.run(ref, "tuned").recording.angle_deg,
                                       plain.run(ref, "tuned").recording.angle_deg)
@@ -40,14 +41,22 @@ def test_ranking_check_runs_on_copies_and_is_reported() -> None:
                                                nan_ok=True)
         # the model's own RMSE ranking: the members' mean RMSE against each copy's RMSE
         assert np.all(check.plant_rmse_deg > 0) and np.all(check.plant_rmse_deg <= check.plant_cost)
+        # the RMSE ranking is over the sets where no member diverged (NaN with fewer than 2)
         ok = np.isfinite(check.model_rmse_deg)
-        if ok.sum() >= 2:
-            assert check.spearman_rmse == pytest.approx(
-                spearman_corr(check.model_rmse_deg[ok], check.plant_rmse_deg[ok]), nan_ok=True)
+        expected = (spearman_corr(check.model_rmse_deg[ok], check.plant_rmse_deg[ok])
+                    if ok.sum() >= 2 else float("nan"))
+        assert check.spearman_rmse == pytest.approx(expected, nan_ok=True)
+        finite_rankings += int(ok.sum() >= 2)
+    assert finite_rankings >= 1  # the branch that ranks is taken at least once
     summary = session_summary(checked)
     assert summary["ranking"]["step"]["n"] == 4
     tuned = summary["runs"]["sine"]["tuned"]
-    assert tuned["sim_vs_real_rmse_deg"] is not None and tuned["abs_rmse_error_deg"] >= 0
+    # the model's simulated RMSE against the recorded run's (both in the summary)
+    assert tuned["sim_vs_real_rmse_deg"] is not None
+    real = checked.run("sine", "tuned").recording
+    real_rmse_deg = float(np.sqrt(np.mean((real.angle_deg - real.ref_deg) ** 2)))
+    assert tuned["abs_rmse_error_deg"] == pytest.approx(
+        abs(tuned["simulated_rmse_deg"] - real_rmse_deg))
     head = tables.headline([summary])
     assert head["sine"]["prediction"]["tunings_checked"] == 1
     assert head["sine"]["prediction"]["median_spearman"] == summary["ranking"]["sine"]["spearman"]
