@@ -66,9 +66,10 @@ def test_parse_options_reads_key_value_pairs_and_refuses_the_rest() -> None:
 
 
 def test_the_simulated_knee_is_an_entry_point_and_a_module_factory() -> None:
-    if "simulated" not in device_names():  # a venv installed before the group existed
-        pytest.skip("the nmes.devices entry points are not installed: pip install -e .")
-    assert {"simulated", "rehastim2"} <= set(device_names())
+    # a regression of pyproject.toml's entry points fails here (a venv installed before the
+    # group existed needs `make install`)
+    assert {"simulated", "rehastim2"} <= set(device_names()), (
+        "the nmes.devices entry points are not installed: pip install -e .")
     assert find_factory("rehastim2").__name__ == "rehastim2_device"
     assert find_factory("simulated") is simulated_device
     assert find_factory("bridge.devices.simulated:simulated_device") is simulated_device

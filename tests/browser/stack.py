@@ -8,7 +8,6 @@ else the tests do goes through the browser.
 from __future__ import annotations
 
 import datetime as dt
-import importlib.util
 import os
 import re
 import subprocess
@@ -36,11 +35,6 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-
 PASSWORD = "clinic-password-1"
 RUN_TIMEOUT_MS = 120_000
 STOP_LINE = re.compile(r"^(\S+ \S+) WARNING .*run (\d+): stop requested")
-
-
-def has_worker_command() -> bool:
-    """Whether ``nmes worker`` exists in this build."""
-    return importlib.util.find_spec("nmes_cli.worker_cmd") is not None
 
 
 FLOW_BRIDGE_ARGS = ("--max-pw-hold-ms", "250")
@@ -159,8 +153,8 @@ def running_stack(tmp_path_factory: pytest.TempPathFactory, name: str, *,
                   worker: bool = False) -> Iterator[Stack]:
     """The body of a test module's ``stack`` fixture: a migrated, seeded :class:`Stack` with
     its server, the simulated bridge of preset ``bridge`` (seed 3, more options
-    ``bridge_args``; none if ``None``) and ``nmes worker`` if ``worker`` (and this build has
-    it); stopped at the end. Skips without Debian's chromium."""
+    ``bridge_args``; none if ``None``) and ``nmes worker`` if ``worker``; stopped at the end.
+    Skips without Debian's chromium."""
     if not Path(CHROMIUM).exists():
         pytest.skip(f"needs Debian's chromium at {CHROMIUM}")
     st = Stack(tmp_path_factory.mktemp(name))
@@ -169,7 +163,7 @@ def running_stack(tmp_path_factory: pytest.TempPathFactory, name: str, *,
         st.start_server()
         if bridge is not None:
             st.start_bridge(preset=bridge, seed=3, extra_args=bridge_args)
-        if worker and has_worker_command():
+        if worker:
             st.start_worker()
         yield st
     finally:

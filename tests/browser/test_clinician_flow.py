@@ -22,7 +22,6 @@ from tests.browser.stack import (
     api_client,
     confirm_run,
     controlled_session,
-    has_worker_command,
     launch_browser,
     login,
     new_page,
@@ -269,7 +268,6 @@ def check_lazy_run_plots(page: Any) -> None:
         assert plot.get_attribute("data-plotted") == "1", plot.inner_text()
 
 
-@pytest.mark.skipif(not has_worker_command(), reason="needs `nmes worker` (workers/)")
 def test_two_sessions_and_admin_history(stack: Stack, browser: Any, shots_root: Path) -> None:
     shots = Shots(shots_root, "two_sessions")
     page = new_page(browser)
