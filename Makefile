@@ -35,10 +35,7 @@ install-dev: $(DEV_STAMP)
 demo: $(STAMP)
 	$(BIN)/nmes demo
 
-test: $(DEV_STAMP)
-	$(BIN)/ruff check .
-	$(BIN)/mypy
-	$(BIN)/lint-imports
+test: lint
 	$(BIN)/pytest -n 2 -q
 
 test-fast: $(DEV_STAMP)
@@ -54,10 +51,13 @@ test-postgres: $(DEV_STAMP)
 		$(BIN)/pytest -n 2 -q -m postgres --ignore=tests/api tests; \
 		code=$$?; [ $$code -eq 0 ] || [ $$code -eq 5 ]
 
+# ruff, mypy, the import layers, and tests that cannot fail (tools/lint_tests.py: an
+# assert-free test function, an always-true `len(x) >= 0`)
 lint: $(DEV_STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 	$(BIN)/lint-imports
+	$(BIN)/python tools/lint_tests.py tests
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache
