@@ -136,3 +136,27 @@ def test_the_command_fails_on_a_bad_file_and_passes_on_a_good_one(tmp_path: Path
     ok = subprocess.run([sys.executable, str(LINT), str(tmp_path)], capture_output=True,
                         text=True, timeout=60)
     assert ok.returncode == 0 and ok.stdout == "", ok.stdout
+
+
+def _tool(command: str) -> str:
+    """The program a lint command runs (``python tools/x.py``: the script)."""
+    words = command.replace("$(BIN)", ".venv/bin").split()
+    return words[1] if words[0].endswith("/python") else words[0]
+
+
+def test_the_pre_commit_hooks_are_the_lint_steps_of_the_makefile() -> None:
+    import yaml
+
+    makefile = (REPO_ROOT / "Makefile").read_text().splitlines()
+    start = makefile.index("lint: $(DEV_STAMP)") + 1
+    recipe = []
+    for line in makefile[start:]:
+        if not line.startswith("\t"):
+            break
+        recipe.append(line.strip())
+    config = yaml.safe_load((REPO_ROOT / ".pre-commit-config.yaml").read_text())
+    assert [r["repo"] for r in config["repos"]] == ["local"]  # nothing fetched
+    hooks = config["repos"][0]["hooks"]
+    assert all(h["language"] == "system" for h in hooks)
+    assert sorted(_tool(h["entry"]) for h in hooks) == sorted(_tool(c) for c in recipe)
+    assert len(recipe) == 4
