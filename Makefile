@@ -11,6 +11,10 @@ PIP := $(BIN)/pip install -q $(if $(TORCH_WHEELS),--find-links $(TORCH_WHEELS))
 
 .PHONY: install install-dev demo test test-fast test-postgres lint clean
 
+# Two pytest-xdist workers; the tests that share a module-scoped fixture stay on one of them
+# (tests/conftest.py marks them), so an expensive fixture is built once, not once a worker.
+XDIST := -n 2 --dist loadgroup
+
 # Python's bytecode caches (__pycache__, ignored by git) on, even where the environment turns
 # them off: without them every process (each pytest worker, each server a test starts, nmes
 # demo's API, worker and bridge) compiles torch, numpy, FastAPI and the project again.
@@ -36,19 +40,19 @@ demo: $(STAMP)
 	$(BIN)/nmes demo
 
 test: lint
-	$(BIN)/pytest -n 2 -q
+	$(BIN)/pytest $(XDIST) -q
 
 test-fast: $(DEV_STAMP)
-	$(BIN)/pytest -n 2 -q -m "not slow and not postgres and not browser"
+	$(BIN)/pytest $(XDIST) -q -m "not slow and not postgres and not browser"
 
 # The PostgreSQL + Redis tier (servers on 127.0.0.1; see .ci/run and docs/deploy.md)
 NMES_TEST_DATABASE_URL ?= postgresql+psycopg://postgres@127.0.0.1:5432/test
 NMES_TEST_REDIS_URL ?= redis://127.0.0.1:6379/0
 test-postgres: $(DEV_STAMP)
 	NMES_TEST_DATABASE_URL=$(NMES_TEST_DATABASE_URL) NMES_TEST_REDIS_URL=$(NMES_TEST_REDIS_URL) \
-		$(BIN)/pytest -n 2 -q -m "not browser" tests/api
+		$(BIN)/pytest $(XDIST) -q -m "not browser" tests/api
 	NMES_TEST_DATABASE_URL=$(NMES_TEST_DATABASE_URL) NMES_TEST_REDIS_URL=$(NMES_TEST_REDIS_URL) \
-		$(BIN)/pytest -n 2 -q -m postgres --ignore=tests/api tests; \
+		$(BIN)/pytest $(XDIST) -q -m postgres --ignore=tests/api tests; \
 		code=$$?; [ $$code -eq 0 ] || [ $$code -eq 5 ]
 
 # ruff, mypy, the import layers, and tests that cannot fail (tools/lint_tests.py: an

@@ -63,13 +63,32 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Skip the tests marked ``postgres`` (in every tier) without the env variable."""
+    """Skip the tests marked ``postgres`` (in every tier) without the env variable; keep the
+    tests that share a module-scoped fixture on one pytest-xdist worker."""
+    group_by_module_fixture(items)
     if os.environ.get(PG_ENV):
         return
     skip = pytest.mark.skip(reason=f"needs PostgreSQL ({PG_ENV})")
     for item in items:
         if "postgres" in item.keywords:
             item.add_marker(skip)
+
+
+def group_by_module_fixture(items: list[pytest.Item]) -> None:
+    """Mark every test that uses a module-scoped fixture ``xdist_group(<its module>)``.
+
+    Under ``pytest -n 2 --dist loadgroup`` (make test, make test-fast) the tests of one group
+    run on one worker, so a module's expensive fixture (a stack of servers and a browser, two
+    simulated study sessions, eight trainings on the recordings) is built once, not once per
+    worker that happens to draw one of its tests; the other tests are spread one by one.
+    """
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        if info is None:
+            continue
+        if any(defs and defs[-1].scope == "module"
+               for name, defs in info.name2fixturedefs.items() if name in item.fixturenames):
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
 
 
 @pytest.fixture(scope="session")

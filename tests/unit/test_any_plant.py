@@ -147,8 +147,13 @@ def test_nmes_study_quick_with_plant_module_factory(plant_module: str, tmp_path:
     from nmes_cli.main import main
 
     out = tmp_path / "out"
+    # what is checked is the command's --plant path to study.json; the method on this plant is
+    # the quick-cohort test's above, so the lightest study the command offers will do (one
+    # model, no current-only comparison, no ranking check: 8.4 min of this test's 8.5 under a
+    # load of 20 were the full-size study's)
     with contextlib.redirect_stdout(io.StringIO()):
         assert main(["study", "--quick", "--workers", "1", "--plant", f"{plant_module}:make",
+                     "--members", "1", "--no-compare", "--ranking-sets", "0",
                      "--out", str(out)]) == 0
     doc = json.loads((out / "study.json").read_text())
     assert doc["meta"]["plant"] == f"{plant_module}:make"

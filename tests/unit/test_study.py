@@ -334,7 +334,11 @@ def test_results_do_not_depend_on_the_number_of_workers() -> None:
 
 @pytest.fixture(scope="module")
 def quick_study(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any], str]:
-    """``nmes study --quick --seed 0`` run once: its folder, study.json and what it printed."""
+    """``nmes study --quick --seed 0 --ranking-sets 0`` run once: its folder, study.json and what
+    it printed. The ranking check runs on copies of the knee and leaves the runs as they are
+    (tests/unit/test_prediction.py shows it on a session, with a tiny model), so the runs this
+    test judges are those of ``nmes study --quick``; the check itself roughly doubles the
+    time."""
     import contextlib
     import io
 
@@ -343,7 +347,8 @@ def quick_study(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[st
     out = tmp_path_factory.mktemp("quick-study")
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
-        assert main(["study", "--quick", "--seed", "0", "--out", str(out)]) == 0
+        assert main(["study", "--quick", "--seed", "0", "--ranking-sets", "0",
+                     "--out", str(out)]) == 0
     return out, json.loads((out / "study.json").read_text()), printed.getvalue()
 
 
