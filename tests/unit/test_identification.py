@@ -385,7 +385,7 @@ def rotation(recordings_dir: Path, subject: str, held_out: int) -> dict[str, obj
     assert len(recs) == 4
     test = recs[held_out]
     train_recs = [r for i, r in enumerate(recs) if i != held_out]
-    row: dict[str, object] = {"test": test.name}
+    row: dict[str, object] = {"test": test.name, "subject": subject, "held_out": held_out}
     for name in ("paper", "default"):
         model = train(train_recs, name, seed=0, holdout=[test])
         assert model.report is not None
@@ -413,10 +413,10 @@ def all_rotations(recordings_dir: Path) -> list[dict[str, object]]:
     return rows
 
 
-@pytest.mark.slow  # two trainings on the real recordings: about 20 s on an idle 2-core machine
-def test_default_beats_paper_in_free_run_one_rotation(recordings_dir: Path) -> None:
-    row = rotation(recordings_dir, "P1", 3)
-    print_table([row])
+@pytest.mark.slow  # one of the eight rotations (the module's fixture trains them once for all)
+def test_default_beats_paper_in_free_run_one_rotation(
+        all_rotations: list[dict[str, object]]) -> None:
+    row = next(r for r in all_rotations if (r["subject"], r["held_out"]) == ("P1", 3))
     assert float(row["default"]) < 0.75 * float(row["paper"])  # type: ignore[arg-type]
 
 
