@@ -26,7 +26,6 @@ from tests.browser.stack import (
     Shots,
     Stack,
     api_client,
-    has_worker_command,
     launch_browser,
     login,
     new_page,
@@ -34,8 +33,7 @@ from tests.browser.stack import (
     wait_run_end,
 )
 
-pytestmark = [pytest.mark.browser, pytest.mark.slow,
-              pytest.mark.skipif(not has_worker_command(), reason="needs `nmes worker`")]
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
 playwright_api = pytest.importorskip("playwright.sync_api")
 CLICK_GOAL = 20
 """Issue 30's goal: a session with four controlled runs in at most this many clicks."""
