@@ -77,6 +77,9 @@ $("rho_max_us").addEventListener("change", () => {
   if (rmax > 0) $("pw_upper_us").value = defaultUpperUs(rmax);
 });
 window.addEventListener("load", () => {
+  // rho_max pre-filled from last session: its default bound with it
+  const rmax = Number($("rho_max_us").value);
+  if (!$("pw_upper_us").value && rmax > 0) $("pw_upper_us").value = defaultUpperUs(rmax);
   checkWarning();
   plotRho();
   resumeActive(data, "rho test").then((run) => { if (run) applyResult(run); }).catch(showError);
