@@ -20,6 +20,7 @@ from typing import Any
 
 import pytest
 
+from nmes.protocols import session_pw_upper_us
 from tests.browser.stack import (
     FLOW_BRIDGE_ARGS,
     RUN_TIMEOUT_MS,
@@ -155,7 +156,7 @@ def test_a_later_session_with_four_controlled_runs_in_at_most_20_clicks(
                 assert "Hz" in page.inner_text("#stim-settings")
                 for ro in ("#ro-angle", "#ro-ref", "#ro-error", "#ro-pw"):
                     assert re.fullmatch(r"-?\d+(\.\d)?", page.inner_text(ro)), ro
-                assert page.inner_text("#ro-bound") == "330"
+                assert page.inner_text("#ro-bound") == f"{session_pw_upper_us(330):.0f}"
                 assert re.search(r"Session \d+:\d\d · stimulation \d+:\d\d",
                                  page.inner_text("#session-clock"))
             else:
