@@ -156,7 +156,9 @@ def do_controlled(page: Any, shots: Shots) -> None:
             page.wait_for_timeout(6000)
             shots(page, f"controlled_{ref}_{src}_live", full_page=False)
             wait_run_end(page)
-            assert page.is_visible("#rest-timer.active")  # rest starts after each run
+            # the suite's clinics rest 0 s between runs (the server's rule): no rest runs, so
+            # its controls stay hidden (the walk test runs a short rest between its runs)
+            assert page.is_hidden("#rest-timer") and page.is_hidden("#skip-rest")
             shots(page, f"controlled_{ref}_{src}_metrics")
     page.once("dialog", lambda d: d.accept())
     page.click("#close-session")

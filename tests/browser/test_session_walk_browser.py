@@ -12,6 +12,7 @@ error and PW readouts, and the session clock.
 
 from __future__ import annotations
 
+import contextlib
 import re
 import time
 from collections.abc import Iterator
@@ -37,6 +38,8 @@ from tests.browser.stack import (
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 playwright_api = pytest.importorskip("playwright.sync_api")
 CLICK_GOAL = 20
+WALK_REST_S = 8.0
+"""The walk clinic's rest between runs (s): the protocol's 180 s, shortened for the test."""
 """Issue 30's goal: a session with four controlled runs in at most this many clicks."""
 
 
@@ -94,6 +97,25 @@ def wait_prepared(page: Any, stack: Stack, patient_id: int) -> None:
 def test_a_later_session_with_four_controlled_runs_in_at_most_20_clicks(
         stack: Stack, shots_root: Path) -> None:
     patient_id = first_session_through_the_api(stack)
+    with clinic_rest(stack, WALK_REST_S):
+        walk_a_later_session(stack, shots_root, patient_id)
+
+
+@contextlib.contextmanager
+def clinic_rest(stack: Stack, rest_s: float) -> Iterator[None]:
+    """The clinic's rest between runs set to ``rest_s`` (the server's rule), then back to 0
+    (the suite's default, for the module's other tests on the same stack)."""
+    admin = api_client(stack, "admin")
+    url = f"/api/v1/clinics/{stack.ids['clinic_a']}"
+    admin.patch(url, json={"rest_between_runs_s": rest_s}).raise_for_status()
+    try:
+        yield
+    finally:
+        admin.patch(url, json={"rest_between_runs_s": 0}).raise_for_status()
+
+
+def walk_a_later_session(stack: Stack, shots_root: Path, patient_id: int) -> None:
+    """Session 2 walked click by click; the server's short rest runs out between the runs."""
     shots = Shots(shots_root, "session_walk")
     with playwright_api.sync_playwright() as pw:
         browser = launch_browser(pw)
@@ -137,6 +159,9 @@ def test_a_later_session_with_four_controlled_runs_in_at_most_20_clicks(
         tuning_clicks = len(clicks.log) - tuning_clicks_before
         page.wait_for_url(re.compile(r".*/controlled$"))
         shots(page, "controlled_start")
+        # the rest after the rho check step may still run (the server's count): it ends alone
+        page.wait_for_selector("#rest-timer", state="hidden",
+                               timeout=int(WALK_REST_S * 1000) + 10_000)
         assert page.is_hidden("#skip-rest") and page.is_hidden("#rest-timer")
         assert "0 of 4 planned runs complete" in page.inner_text("#plan-count")
         for n in range(1, 9):  # four runs; an incomplete one is repeated (and counted)
@@ -167,6 +192,10 @@ def test_a_later_session_with_four_controlled_runs_in_at_most_20_clicks(
             which = re.sub(r"\W+", "_", label.split(": ")[-1])
             shots(page, f"controlled_{n}_done_{which}")
             assert page.is_visible("#rest-timer") and page.is_visible("#skip-rest")
+            # the rest runs out by itself (no click): its controls go
+            page.wait_for_selector("#rest-timer", state="hidden",
+                                   timeout=int(WALK_REST_S * 1000) + 10_000)
+            assert page.is_hidden("#skip-rest")
         assert "4 of 4 planned runs complete" in page.inner_text("#plan-count")
         assert page.is_visible("#plan-done")
         # nothing is given up: the close button is the primary one and closes at once
