@@ -3,6 +3,8 @@
 Tracking metrics take the reference and the knee angle in deg and the sample times in s.
 A run in which the leg never came within the tracking band of the reference is "NC" (not
 calculated): :func:`tec_s` returns ``None`` and :func:`run_metrics` reports RMSE as ``None`` too.
+:func:`model_tracking` judges a *simulated* response (a gain set on the patient's models) the
+way the clinic judges a run: the one home of "tracks on the model".
 """
 
 from __future__ import annotations
@@ -12,9 +14,14 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import numpy.typing as npt
 
+from nmes.references import TRANSIENT_S
+
 TRACKING_BAND_DEG = 5.0
 LOSS_DURATION_S = 5.0
 OP_SETTLE_S = 5.0
+IN_BAND_FRACTION = 0.8
+"""A simulated response tracks when, after the reference's transient, it is within the band at
+least this share of the time (:func:`model_tracking`)."""
 
 
 def _arrays(*xs: npt.ArrayLike) -> list[npt.NDArray[np.float64]]:
@@ -160,3 +167,63 @@ def run_metrics(
         avstd_op_deg=avstd,
         duration_s=duration_s(t),
     )
+
+
+@dataclass(frozen=True)
+class ModelTracking:
+    """How a simulated closed-loop response follows the reference (:func:`model_tracking`).
+
+    ``tracks`` is None when there is no response to judge; ``in_band_fraction`` and
+    ``model_rmse_deg`` are taken after the reference's transient, ``model_tec_s`` over the
+    whole run (None: NC).
+    """
+
+    tracks: bool | None
+    in_band_fraction: float | None
+    model_tec_s: float | None
+    model_rmse_deg: float | None
+
+    def to_dict(self) -> dict[str, object]:
+        """``{"tracks", "in_band_fraction", "model_tec_s", "model_rmse_deg"}``."""
+        return asdict(self)
+
+
+NO_RESPONSE = ModelTracking(None, None, None, None)
+"""What :func:`model_tracking` says when no response is stored."""
+
+
+def model_tracking(t_s: npt.ArrayLike, ref_deg: npt.ArrayLike,
+                   angle_deg: npt.ArrayLike | None, reference: str) -> ModelTracking:
+    """Whether a simulated response tracks the reference, judged as the clinic judges a run.
+
+    After the reference's transient (:data:`nmes.references.TRANSIENT_S`), the simulated knee
+    is within :data:`TRACKING_BAND_DEG` at least :data:`IN_BAND_FRACTION` of the time, and
+    its TEC covers the whole run (tracking is never lost for :data:`LOSS_DURATION_S`).
+    "Came within 5 deg once" (the tuner's ``tracks`` flag) is not enough: a flat 22 deg
+    answer to the 10-40 deg sine touches the band twice per period.
+
+    Parameters
+    ----------
+    t_s, ref_deg : the run's instants (s) and reference (deg).
+    angle_deg : the simulated knee angle (deg) on the same instants; None entries or NaN mean
+        the model diverged (the response does not track). None, empty or of another length:
+        nothing to judge (:data:`NO_RESPONSE`).
+    reference : "sine" or "step" (its transient is skipped).
+    """
+    if angle_deg is None or t_s is None or ref_deg is None:
+        return NO_RESPONSE
+    t = np.asarray(t_s, dtype=np.float64)
+    r = np.asarray(ref_deg, dtype=np.float64)
+    a = np.asarray([np.nan if v is None else v for v in angle_deg]
+                   if isinstance(angle_deg, list) else angle_deg, dtype=np.float64)
+    if t.ndim != 1 or t.size == 0 or a.shape != t.shape or r.shape != t.shape:
+        return NO_RESPONSE
+    if not np.isfinite(a).all():  # the model diverged
+        return ModelTracking(False, 0.0, None, None)
+    after = t >= t[0] + TRANSIENT_S.get(reference, 0.0)
+    err = np.abs(r[after] - a[after])
+    in_band = float(np.mean(err <= TRACKING_BAND_DEG)) if err.size else 0.0
+    tec = tec_s(t, r, a)
+    whole = tec is not None and tec >= float(t[-1] - t[0]) - 1e-6
+    return ModelTracking(bool(whole and in_band >= IN_BAND_FRACTION), in_band, tec,
+                         float(np.sqrt(np.mean(err ** 2))) if err.size else None)

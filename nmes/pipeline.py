@@ -17,7 +17,9 @@ platform's workers (they load the recordings from the database and call it with 
    reference, inside a **trust region** of SPEC 5's box (:func:`tuning_box`: around the
    protocol's conservative gains and the best gain set already run safely on the patient),
    ranking gain sets by the members' mean cost + k std (:func:`nmes.tuning.robust_cost`), and
-   returns the ranked candidates with their uncertainty (docs/tuning.md).
+   returns the ranked candidates with their uncertainty (docs/tuning.md), and the ONE
+   recommendation rule (:func:`nmes.recommend.recommend`) says which to run: the model's
+   pick, the incumbent, or the fallback known to be safe.
 
 :func:`prepare_session` chains the three for the references of a session, with ONE seeding
 rule (:func:`pipeline_seeds`): a single integer seed gives independent streams for training
@@ -42,6 +44,7 @@ from nmes.identification.ensemble import (
     ensemble_report,
     train_ensemble,
 )
+from nmes.recommend import recommend, recommended
 from nmes.recordings import Recording
 from nmes.trust import best_safe_run, tuning_box
 from nmes.tuning import (
@@ -195,17 +198,21 @@ def rank_gains(model: ModelEnsemble | TrainedModel, *, reference: str, condition
     ranked on the float64 reference path, best first, each with its simulated response and
     uncertainty; the patient's best safe run (:func:`nmes.trust.best_safe_run`) stays first
     unless the models predict a clear gain over it (:func:`nmes.tuning.keep_incumbent`).
+    Then :func:`nmes.recommend.recommend` says which candidate to run
+    (``settings["recommendation"]``: the model's pick, the incumbent or the fallback, which
+    it appends to the candidates when it is not the incumbent).
     """
     result = tune_iga(model.narx, reference, condition, pw0_us=float(rho_min_us),
                       pw_upper_us=float(pw_upper_us), preset=preset, seed=int(seed),
                       duration_s=duration_s, box=box,
                       uncertainty_k=uncertainty_k, progress=progress)
     incumbent = best_safe_run(evidence)
-    if incumbent is None:
-        return result
-    return keep_incumbent(result, model.narx, incumbent.gains, incumbent.rmse_deg,
-                          pw0_us=float(rho_min_us), pw_upper_us=float(pw_upper_us),
-                          duration_s=duration_s)
+    if incumbent is not None:
+        result = keep_incumbent(result, model.narx, incumbent.gains, incumbent.rmse_deg,
+                                pw0_us=float(rho_min_us), pw_upper_us=float(pw_upper_us),
+                                duration_s=duration_s)
+    return recommend(result, model.narx, pw0_us=float(rho_min_us),
+                     pw_upper_us=float(pw_upper_us), duration_s=duration_s)
 
 
 @dataclass(frozen=True)
@@ -276,6 +283,11 @@ class PreparedSession:
     def best_gains(self) -> dict[str, tuple[float, float, float, float]]:
         """The top-ranked (alpha1, alpha2, ks, beta) per tuned reference."""
         return {ref: r.best.gains.as_tuple() for ref, r in self.tuning.items()}
+
+    def recommended_gains(self) -> dict[str, tuple[float, float, float, float]]:
+        """The recommended (alpha1, alpha2, ks, beta) per tuned reference
+        (:func:`nmes.recommend.recommended`)."""
+        return {ref: recommended(r).gains.as_tuple() for ref, r in self.tuning.items()}
 
 
 def prepare_session(request: SessionRequest, *,

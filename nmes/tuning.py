@@ -512,7 +512,10 @@ class Candidate:
     averaged over the ensemble's members. The uncertainty: ``cost_mean`` and ``cost_std`` over
     the members, ``spread_deg`` the members' mean disagreement on the response (the time mean
     of ``angle_spread_deg``, their standard deviation per tick); 0 for a single model.
-    ``angle_deg`` is the members' mean response.
+    ``angle_deg`` is the members' mean response; ``member_rmse_deg`` each member's simulated
+    RMSE (NaN where it diverged). ``source`` says where a candidate that the tuner did not
+    find comes from: "incumbent" (:func:`keep_incumbent`), "fallback"
+    (:func:`nmes.recommend.recommend`); empty for the tuner's own.
     """
 
     gains: RiseGains
@@ -529,6 +532,8 @@ class Candidate:
     spread_deg: float = 0.0
     angle_spread_deg: FloatArray = field(default_factory=lambda: np.empty(0), repr=False)
     members: int = 1
+    member_rmse_deg: tuple[float, ...] = ()
+    source: str = ""
 
     @property
     def uncertain(self) -> bool:
@@ -557,7 +562,10 @@ class Candidate:
             "cost_std": _finite_or_none(self.cost_std),
             "spread_deg": _finite_or_none(self.spread_deg),
             "uncertain": self.uncertain,
+            "member_rmse_deg": [_finite_or_none(v) for v in self.member_rmse_deg],
         }
+        if self.source:
+            d["source"] = self.source
         if trajectories:
             d["angle_deg"] = [_finite_or_none(v) for v in self.angle_deg.tolist()]
             d["pw_us"] = self.pw_us.tolist()
@@ -884,6 +892,7 @@ def _candidates(sim: EnsembleSimulation, genes: FloatArray,
     angle, spread = sim.angle_deg, sim.angle_spread_deg
     rmse, rmse_tr = sim.mean_of("rmse_deg"), sim.mean_of("transient_rmse_deg")
     tv = sim.mean_of("pw_variation_per_s")
+    member_rmse = sim._stack("rmse_deg")
     k = each.shape[0]
     return [
         Candidate(gains=RiseGains(*(float(v) for v in genes[i])), cost=float(cost[i]),
@@ -892,7 +901,8 @@ def _candidates(sim: EnsembleSimulation, genes: FloatArray,
                   pw_us=sim.pw_us[i], pw_variation_per_s=float(tv[i]),
                   cost_mean=float(np.mean(each[:, i])), cost_std=float(np.std(each[:, i])),
                   spread_deg=float(np.nanmean(spread[i])) if k > 1 else 0.0,
-                  angle_spread_deg=spread[i] if k > 1 else np.empty(0), members=k)
+                  angle_spread_deg=spread[i] if k > 1 else np.empty(0), members=k,
+                  member_rmse_deg=tuple(float(v) for v in member_rmse[:, i]))
         for i in range(genes.shape[0])
     ]
 
@@ -915,6 +925,26 @@ def _finalise(optimizer: str, objective: Objective, genes: FloatArray, fast_cost
     )
 
 
+INCUMBENT_SOURCE = "incumbent"
+"""``source`` of the candidate that is the patient's best safe run (:func:`keep_incumbent`)."""
+
+
+def simulated_candidate(result: TuningResult, model: NarxMlp | Sequence[NarxMlp],
+                        gains: Sequence[float], *, pw0_us: float, pw_upper_us: float,
+                        duration_s: float | None = None, source: str = "") -> Candidate:
+    """A gain set the tuner did not find, as a candidate of ``result``: simulated on the
+    models' reference path with the tuning's own cost settings (box, PW-variation weight, k),
+    so its cost, RMSE and spread compare with the tuner's candidates; ``source`` marks it."""
+    genes = np.asarray([gains], dtype=np.float64)
+    sim = simulate_gains(model, genes, result.reference, result.condition, pw0_us=pw0_us,
+                         pw_upper_us=pw_upper_us, duration_s=duration_s, box=result.box,
+                         pw_variation_weight=float(result.settings.get(
+                             "pw_variation_weight", PW_VARIATION_WEIGHT_DEG)),
+                         uncertainty_k=float(result.settings.get(
+                             "uncertainty_k", UNCERTAINTY_K)))
+    return replace(_candidates(sim, genes, sim.cost)[0], source=source)
+
+
 def keep_incumbent(result: TuningResult, model: NarxMlp | Sequence[NarxMlp],
                    incumbent_gains: Sequence[float], recorded_rmse_deg: float, *,
                    pw0_us: float, pw_upper_us: float, duration_s: float | None = None,
@@ -933,14 +963,8 @@ def keep_incumbent(result: TuningResult, model: NarxMlp | Sequence[NarxMlp],
     compared and which won.
     """
     genes = np.asarray([incumbent_gains], dtype=np.float64)
-    # what the tuner says of the incumbent, with the tuning's own cost settings
-    sim = simulate_gains(model, genes, result.reference, result.condition, pw0_us=pw0_us,
-                         pw_upper_us=pw_upper_us, duration_s=duration_s, box=result.box,
-                         pw_variation_weight=float(result.settings.get(
-                             "pw_variation_weight", PW_VARIATION_WEIGHT_DEG)),
-                         uncertainty_k=float(result.settings.get(
-                             "uncertainty_k", UNCERTAINTY_K)))
-    inc = _candidates(sim, genes, sim.cost)[0]
+    inc = simulated_candidate(result, model, genes[0], pw0_us=pw0_us, pw_upper_us=pw_upper_us,
+                              duration_s=duration_s, source=INCUMBENT_SOURCE)
     best = result.best
     margin_deg = abs(inc.rmse_deg - float(recorded_rmse_deg))
     others = [c for c in result.candidates if is_separate(c.gains.as_tuple(), genes)]

@@ -1,9 +1,11 @@
 """The tuning page's read model: candidates the clinician can believe, and the model's health.
 
 - **Tracks on the model** is judged on each candidate's stored simulated response, the way the
-  clinic judges a real run (SPEC 6): after the reference's transient (``TRANSIENT_S``), the
-  simulated knee is within the 5 deg band at least :data:`IN_BAND_FRACTION` of the time, and
-  its TEC covers the whole run (tracking is never lost for 5 s). "Came within 5 deg once" (the
+  clinic judges a real run (SPEC 6; :func:`nmes.metrics.model_tracking`, the one home of the
+  rule, which the session pipeline's recommendation uses too): after the reference's
+  transient (``TRANSIENT_S``), the simulated knee is within the 5 deg band at least
+  :data:`IN_BAND_FRACTION` of the time, and its TEC covers the whole run (tracking is never
+  lost for 5 s). "Came within 5 deg once" (the
   tuner's own ``tracks`` flag) is not enough: a flat 22 deg answer to the 10-40 deg sine
   touches the band twice per period.
 - Non-tracking candidates show "does not track" instead of the tuner's penalised cost (a cost
@@ -25,17 +27,14 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-import numpy as np
-
 from backend.models import ModelVersion, TuningRecord
 from backend.services.modeling import PROPOSAL_SOURCE
-from nmes.metrics import TRACKING_BAND_DEG, tec_s
+from nmes.metrics import IN_BAND_FRACTION  # noqa: F401 (the pages read it here)
+from nmes.metrics import model_tracking as model_tracking_of
 from nmes.paper import GAIN_NAMES
-from nmes.references import TRANSIENT_S
 from nmes.simulation import NON_TRACKING_COST
 from nmes.tuning import is_separate
 
-IN_BAND_FRACTION = 0.8
 MAX_SHOWN = 5
 
 
@@ -47,25 +46,9 @@ def model_tracking(candidate: dict[str, Any], settings: dict[str, Any],
     ``model_tec_s`` and ``model_rmse_deg`` (after the transient).
     """
     resp = candidate.get("response") or {}
-    angle, t, ref = resp.get("angle_deg"), settings.get("t_s"), settings.get("ref_deg")
-    if not angle or not t or not ref or len(angle) != len(t) or len(ref) != len(t):
-        return {"tracks": None, "in_band_fraction": None, "model_tec_s": None,
-                "model_rmse_deg": None}
-    t_a = np.asarray(t, dtype=float)
-    a = np.asarray([np.nan if v is None else v for v in angle], dtype=float)
-    r = np.asarray(ref, dtype=float)
-    if not np.isfinite(a).all():  # the model diverged
-        return {"tracks": False, "in_band_fraction": 0.0, "model_tec_s": None,
-                "model_rmse_deg": None}
-    after = t_a >= t_a[0] + TRANSIENT_S.get(reference, 0.0)
-    err = np.abs(r[after] - a[after])
-    in_band = float(np.mean(err <= TRACKING_BAND_DEG)) if err.size else 0.0
-    tec = tec_s(t_a, r, a)
-    run_s = float(t_a[-1] - t_a[0])
-    whole = tec is not None and tec >= run_s - 1e-6
-    return {"tracks": bool(whole and in_band >= IN_BAND_FRACTION),
-            "in_band_fraction": in_band, "model_tec_s": tec,
-            "model_rmse_deg": float(np.sqrt(np.mean(err ** 2))) if err.size else None}
+    # the one judgement of "tracks on the model" (nmes.metrics.model_tracking)
+    return model_tracking_of(settings.get("t_s"), settings.get("ref_deg"),
+                             resp.get("angle_deg"), reference).to_dict()
 
 
 def _as_genes(gains: dict[str, float]) -> list[float]:

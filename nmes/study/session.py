@@ -15,7 +15,7 @@ Session k (0-based) of a virtual subject, on the knee's current day:
    past data selected by :func:`nmes.pipeline.training_runs` (the identification run of
    session 1 and every tuned-gain run, never an empirical-gain run); then the IGA
    (``first-session`` preset in session 1, ``later-session`` after) for the sine and the step
-   reference; the clinician takes the top-ranked candidate;
+   reference; the clinician runs the recommended candidate (:func:`nmes.recommend.recommend`);
 5. (later sessions, optional) a second model trained on this session's identification run
    only, tuned the same way: the comparison the paper left as future work;
 6. four controlled runs separated by 3 min of rest, in the counterbalanced order of
@@ -71,6 +71,7 @@ from nmes.protocols import (
     run_rho_tests,
     session_pw_upper_us,
 )
+from nmes.recommend import recommended
 from nmes.recordings import Recording
 from nmes.simulation import closed_loop_cost, transient_s_of
 from nmes.study.cohort import (
@@ -520,7 +521,9 @@ def simulate_session(
     ctx.boxes.update({ref: r.box for ref, r in tuning.items()})
     model = ensemble.first
     train_recs = [r.recording for r in prepared.training]
-    tuned = {ref: tuning[ref].best.gains for ref in REFERENCES}
+    # the clinic's rule (nmes.recommend): the model's pick, the incumbent or the fallback
+    picked = {ref: recommended(tuning[ref]) for ref in REFERENCES}
+    tuned = {ref: picked[ref].gains for ref in REFERENCES}
     proposals: dict[str, Proposal] = {}
     if opts.tuner == "bayes" and not first:
         proposals = _propose(ctx, ensemble, tuning, past_observations or {},
@@ -554,8 +557,8 @@ def simulate_session(
                 comparison.ensemble, ref, "current_only", comparison.gains[ref], order,
                 knee=twin, simulated_angle_deg=comparison.tuning[ref].best.angle_deg)
         if gain_set == "tuned":
-            sim = (None if ref in proposals and proposal_preferred(proposals[ref])
-                   else tuning[ref].best.angle_deg)
+            sim = (None if (ref in proposals and proposal_preferred(proposals[ref]))
+                   or not picked[ref].angle_deg.size else picked[ref].angle_deg)
             runs.append(ctx.controlled(ensemble, ref, gain_set, tuned[ref], order,
                                        simulated_angle_deg=sim))
         else:

@@ -1,0 +1,158 @@
+"""The recommendation rule (nmes.recommend): model's pick, incumbent or fallback."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from nmes.control import RiseGains
+from nmes.metrics import model_tracking
+from nmes.narx import NarxMlp
+from nmes.pipeline import rank_gains
+from nmes.recommend import (
+    FALLBACK_GAINS,
+    FALLBACK_SOURCE,
+    models_agree,
+    recommend,
+    recommended,
+)
+from nmes.trust import tuning_box
+from nmes.tuning import INCUMBENT_SOURCE, Candidate, IgaSettings, TuningResult, simulate_gains
+from tests.unit.test_simulation import first_order_model
+
+PW = {"pw0_us": 120.0, "pw_upper_us": 300.0, "duration_s": 10.0}
+
+
+@pytest.fixture(scope="module")
+def models() -> list[NarxMlp]:
+    # two members: a fallback simulated on them has one RMSE per member
+    return [first_order_model(seed=0), first_order_model(seed=1)]
+
+
+@pytest.fixture(scope="module")
+def fallback_rmse(models: list[NarxMlp]) -> list[float]:
+    sim = simulate_gains(models, [FALLBACK_GAINS], "sine", "healthy", box=tuning_box(), **PW)
+    return [float(c.breakdown.rmse_deg[0]) for c in sim.costs]
+
+
+def _result(models: list[NarxMlp], candidates: list[Candidate],
+            settings: dict[str, object] | None = None) -> TuningResult:
+    sim = simulate_gains(models, [FALLBACK_GAINS], "sine", "healthy", box=tuning_box(), **PW)
+    return TuningResult(optimizer="iga", reference="sine", condition="healthy", seed=0,
+                        candidates=candidates, evaluations=0, reference_evaluations=0,
+                        elapsed_s=0.0, t_s=sim.t_s, ref_deg=sim.ref_deg, box=tuning_box(),
+                        settings=dict(settings or {}))
+
+
+def _candidate(result_t: np.ndarray, angle: np.ndarray, member_rmse: list[float],
+               gains: tuple[float, float, float, float] = (2.0, 3.0, 20.0, 4.0),
+               source: str = "") -> Candidate:
+    mean = float(np.mean(member_rmse)) if member_rmse else 0.0
+    return Candidate(gains=RiseGains(*gains), cost=mean, rmse_deg=mean, transient_rmse_deg=0.0,
+                     fast_cost=0.0, t_s=result_t, angle_deg=angle, pw_us=np.zeros_like(angle),
+                     members=len(member_rmse), member_rmse_deg=tuple(member_rmse),
+                     source=source)
+
+
+def _shell(models: list[NarxMlp]) -> TuningResult:
+    return _result(models, [])
+
+
+def test_the_models_pick_when_they_agree_and_it_tracks(models: list[NarxMlp],
+                                                       fallback_rmse: list[float]) -> None:
+    shell = _shell(models)
+    good = _candidate(shell.t_s, shell.ref_deg.copy(), [r - 1.0 for r in fallback_rmse])
+    out = recommend(replace(shell, candidates=[good]), models, **PW)
+    rec = out.settings["recommendation"]
+    assert rec["kind"] == "model" and rec["index"] == 0
+    assert rec["models_agree"] and rec["tracks_on_model"]
+    assert recommended(out) is out.candidates[0]
+    # the fallback is on the list all the same, simulated on the models, marked
+    fb = out.candidates[-1]
+    assert fb.source == FALLBACK_SOURCE and fb.gains.as_tuple() == FALLBACK_GAINS
+    assert fb.member_rmse_deg == pytest.approx(fallback_rmse)
+    assert out.reference_evaluations == 1 and "predicted" in rec["reason"]
+
+
+def test_the_fallback_when_one_member_disagrees(models: list[NarxMlp],
+                                                fallback_rmse: list[float]) -> None:
+    shell = _shell(models)
+    # the first member says the pick beats the fallback, the second that it does not
+    split = _candidate(shell.t_s, shell.ref_deg.copy(),
+                       [fallback_rmse[0] - 1.0, fallback_rmse[1] + 0.5])
+    out = recommend(replace(shell, candidates=[split]), models, **PW)
+    rec = out.settings["recommendation"]
+    assert rec["kind"] == "fallback" and not rec["models_agree"] and rec["tracks_on_model"]
+    assert out.candidates[rec["index"]].source == FALLBACK_SOURCE
+    assert recommended(out).gains.as_tuple() == FALLBACK_GAINS
+    assert "empirical set 1" in rec["reason"] and "do not agree" in rec["reason"]
+
+
+def test_the_fallback_when_the_pick_does_not_track_on_the_models(
+        models: list[NarxMlp], fallback_rmse: list[float]) -> None:
+    shell = _shell(models)
+    # every member predicts a lower RMSE, but the mean response sits 8 deg off the reference
+    off = _candidate(shell.t_s, shell.ref_deg + 8.0, [r - 1.0 for r in fallback_rmse])
+    out = recommend(replace(shell, candidates=[off]), models, **PW)
+    rec = out.settings["recommendation"]
+    assert rec["kind"] == "fallback" and rec["models_agree"] and not rec["tracks_on_model"]
+    assert recommended(out).source == FALLBACK_SOURCE
+    assert "no tuned candidate tracks" in rec["reason"]
+
+
+def test_the_incumbent_when_kept_and_as_the_fallback(models: list[NarxMlp],
+                                                     fallback_rmse: list[float]) -> None:
+    shell = _shell(models)
+    inc_gains = (1.5, 2.5, 25.0, 4.0)
+    inc = _candidate(shell.t_s, shell.ref_deg.copy(), [3.0, 3.0], inc_gains, INCUMBENT_SOURCE)
+    tuned = _candidate(shell.t_s, shell.ref_deg.copy(), [1.0, 1.0])
+    note = {"kept": True, "recorded_rmse_deg": 3.1}
+    kept = recommend(replace(shell, candidates=[inc, tuned], settings={"incumbent": note}),
+                     models, **PW)
+    rec = kept.settings["recommendation"]
+    assert rec["kind"] == "incumbent" and rec["index"] == 0
+    assert len(kept.candidates) == 2  # the incumbent is the fallback: nothing appended
+    assert "3.1 deg recorded" in rec["reason"]
+    # the tuner's best replaced the incumbent, but a member predicts it worse than the
+    # incumbent: back to the best run so far
+    doubtful = _candidate(shell.t_s, shell.ref_deg.copy(), [2.0, 3.5])
+    out = recommend(replace(shell, candidates=[doubtful, inc],
+                            settings={"incumbent": {**note, "kept": False}}), models, **PW)
+    rec = out.settings["recommendation"]
+    assert rec["kind"] == "fallback" and rec["index"] == 1
+    assert recommended(out).gains.as_tuple() == inc_gains and len(out.candidates) == 2
+    assert "best run so far" in rec["reason"]
+
+
+def test_agreement_needs_every_member_finite() -> None:
+    t = np.arange(3.0)
+    pick = _candidate(t, t, [1.0, float("nan")])
+    fb = _candidate(t, t, [5.0, 5.0])
+    assert not models_agree(pick, fb)
+    assert models_agree(_candidate(t, t, [1.0, 4.9]), fb)
+    assert not models_agree(_candidate(t, t, [1.0, 4.9]), fb, margin=0.1)
+    assert not models_agree(_candidate(t, t, []), _candidate(t, t, []))
+
+
+@pytest.mark.slow  # an IGA tuning on two models
+def test_rank_gains_recommends_and_lists_the_fallback(models: list[NarxMlp]) -> None:
+    class Ensemble:
+        narx = models
+
+    out = rank_gains(Ensemble(), reference="sine", condition="healthy",  # type: ignore[arg-type]
+                     rho_min_us=120.0, pw_upper_us=300.0, seed=3, box=tuning_box(),
+                     duration_s=10.0, preset=IgaSettings(population=6, mutation_rate=0.3,
+                                                         generations=4,
+                                                         complete_generations=2))
+    rec = out.settings["recommendation"]
+    assert rec["kind"] in ("model", "fallback")
+    assert [c.source for c in out.candidates].count(FALLBACK_SOURCE) == 1
+    assert out.candidates[-1].gains.as_tuple() == FALLBACK_GAINS
+    assert recommended(out) is out.candidates[rec["index"]]
+    # the stored judgement is the clinic's
+    pick = out.candidates[0]
+    assert rec["tracks_on_model"] == model_tracking(out.t_s, out.ref_deg, pick.angle_deg,
+                                                    "sine").tracks
+    assert out.to_dict()["candidates"][-1]["source"] == FALLBACK_SOURCE
