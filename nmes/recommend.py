@@ -34,7 +34,14 @@ import numpy as np
 from nmes import paper
 from nmes.metrics import model_tracking
 from nmes.narx import NarxMlp
-from nmes.tuning import INCUMBENT_SOURCE, Candidate, TuningResult, simulated_candidate
+from nmes.simulation import result_cost, simulate_closed_loop, transient_s_of
+from nmes.tuning import (
+    INCUMBENT_SOURCE,
+    Candidate,
+    TuningResult,
+    as_models,
+    simulated_candidate,
+)
 
 FALLBACK_SOURCE = "fallback"
 """``source`` of the protocol's conservative set when :func:`recommend` appends it."""
@@ -48,6 +55,27 @@ for their own pick."""
 AGREEMENT_MARGIN = 0.0
 """The share of the fallback's simulated RMSE by which every member must predict the model's
 pick to beat it for the models to agree (docs/tuning.md, "The recommendation")."""
+
+PROBE_SETS = 48
+"""Gain sets drawn uniformly in the tuning's box and judged on the models beside the tuner's
+candidates (fast path, every member): the IGA ranks by its cost, whose PW-variation and
+transient terms rank gain sets on the patient worse than the members' simulated RMSE does
+(docs/study.md, the ranking check), so the model's pick is chosen from a wider pool by that
+RMSE. About 0.03 s per reference (docs/tuning.md)."""
+
+PROBE_SOURCE = "probe"
+"""``source`` of a probe set that became the model's pick (appended, on the reference path)."""
+
+PICK_NEEDS_TRACKING = False
+"""Whether the model's pick must also track on the models (:func:`tracks_on_model`), besides
+the members' agreement, to be recommended. No: on the design seeds the SCI sine tracks on no
+model, and the models' pick there still beat set 1 on the plant (docs/tuning.md, "The
+recommendation"); the judgement is stored and the reason says it."""
+
+DISSENTING_MEMBERS = 1
+"""Members (of 3 or more) that may predict no gain over the fallback while the models still
+agree: one member biased on every gain set (a constant offset of several deg, seen on the
+design seeds) must not veto what the others agree on."""
 
 KINDS = ("model", "incumbent", "fallback")
 
@@ -77,18 +105,88 @@ def tracks_on_model(candidate: Candidate, result: TuningResult) -> bool:
                                result.reference).tracks)
 
 
+def members_agreeing(member_rmse_deg: Sequence[float] | np.ndarray,
+                     fallback_rmse_deg: Sequence[float] | np.ndarray, *,
+                     margin: float = AGREEMENT_MARGIN) -> int:
+    """How many members predict a lower RMSE than the fallback's on that member (by ``margin``
+    of the fallback's); 0 when a member diverged on either or the lengths differ."""
+    mine, theirs = np.asarray(member_rmse_deg, float), np.asarray(fallback_rmse_deg, float)
+    if mine.size == 0 or mine.shape != theirs.shape or not (
+            np.isfinite(mine).all() and np.isfinite(theirs).all()):
+        return 0
+    return int(np.sum(mine < (1.0 - margin) * theirs))
+
+
+def agreement_needed(members: int) -> int:
+    """Members that must predict a gain for the models to agree: all but
+    :data:`DISSENTING_MEMBERS` (all of them with fewer than 3 members)."""
+    return members if members < 3 else members - DISSENTING_MEMBERS
+
+
 def models_agree(candidate: Candidate, fallback: Candidate, *,
                  margin: float = AGREEMENT_MARGIN) -> bool:
-    """Whether every member predicts ``candidate`` to track better than ``fallback``: its
-    simulated RMSE below the fallback's on that member by ``margin`` of the fallback's.
+    """Whether the members agree that ``candidate`` tracks better than ``fallback``: at least
+    :func:`agreement_needed` of them predict it a lower simulated RMSE (each on its own
+    prediction of the fallback: a member biased on every gain set still orders them).
 
     False when a member diverged on either, or the RMSE per member is unknown.
     """
-    mine, theirs = np.asarray(candidate.member_rmse_deg), np.asarray(fallback.member_rmse_deg)
-    if mine.size == 0 or mine.shape != theirs.shape or not (
-            np.isfinite(mine).all() and np.isfinite(theirs).all()):
-        return False
-    return bool(np.all(mine < (1.0 - margin) * theirs))
+    k = len(candidate.member_rmse_deg)
+    return k > 0 and members_agreeing(candidate.member_rmse_deg, fallback.member_rmse_deg,
+                                      margin=margin) >= agreement_needed(k)
+
+
+@dataclass(frozen=True)
+class _Pool:
+    """Gain sets judged on the models: per-member RMSE (K, B)."""
+
+    genes: np.ndarray
+    member_rmse_deg: np.ndarray
+
+
+def _probe_pool(result: TuningResult, models: list[NarxMlp], n: int, *, pw0_us: float,
+                pw_upper_us: float, duration_s: float | None) -> _Pool:
+    """``n`` gain sets drawn uniformly in the tuning's box (seeded by the tuning's seed), on
+    the fast path of every member."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(result.seed), 29]))
+    genes = result.box.sample(rng, n)
+    transient = transient_s_of(result.reference)
+    rmse = np.stack([result_cost(simulate_closed_loop(
+        m, genes, result.reference, result.condition, pw0_us=pw0_us, pw_upper_us=pw_upper_us,
+        duration_s=duration_s, fast=True), transient).rmse_deg for m in models])
+    return _Pool(genes, rmse)
+
+
+def _model_pick(result: TuningResult, candidates: list[Candidate], fallback: Candidate,
+                model: NarxMlp | Sequence[NarxMlp], *, pw0_us: float, pw_upper_us: float,
+                duration_s: float | None, margin: float,
+                probes: int) -> tuple[list[Candidate], int | None]:
+    """The candidates (a probe set appended when it is the pick) and the model's pick's index
+    (None when the tuner found nothing): of the tuner's candidates and ``probes`` sets drawn
+    in the box, the lowest members' mean simulated RMSE among those the members agree beat
+    the fallback; the tuner's best when none does."""
+    own = [i for i, c in enumerate(candidates) if not c.source]
+    if not own:
+        return candidates, None
+    agreeing = [(float(np.mean(c.member_rmse_deg)), i) for i, c in enumerate(candidates)
+                if not c.source and models_agree(c, fallback, margin=margin)]
+    best = min(agreeing) if agreeing else None
+    if probes > 0:
+        pool = _probe_pool(result, as_models(model), probes, pw0_us=pw0_us,
+                           pw_upper_us=pw_upper_us, duration_s=duration_s)
+        need = agreement_needed(pool.member_rmse_deg.shape[0])
+        ok = [j for j in range(probes) if members_agreeing(
+            pool.member_rmse_deg[:, j], fallback.member_rmse_deg, margin=margin) >= need]
+        if ok:
+            j = min(ok, key=lambda j: float(np.mean(pool.member_rmse_deg[:, j])))
+            if best is None or float(np.mean(pool.member_rmse_deg[:, j])) < best[0]:
+                probe = simulated_candidate(result, model, pool.genes[j], pw0_us=pw0_us,
+                                            pw_upper_us=pw_upper_us, duration_s=duration_s,
+                                            source=PROBE_SOURCE)
+                # the fast path chose it; the reference path must still say the models agree
+                if models_agree(probe, fallback, margin=margin):
+                    return [*candidates, probe], len(candidates)
+    return candidates, (own[0] if best is None else best[1])
 
 
 def _finite(x: float) -> float | None:
@@ -102,7 +200,7 @@ def _gains_text(c: Candidate) -> str:
 
 def recommend(result: TuningResult, model: NarxMlp | Sequence[NarxMlp], *, pw0_us: float,
               pw_upper_us: float, duration_s: float | None = None,
-              margin: float = AGREEMENT_MARGIN) -> TuningResult:
+              margin: float = AGREEMENT_MARGIN, probes: int = PROBE_SETS) -> TuningResult:
     """The tuning with its recommendation (see the module notes), and the fallback among its
     candidates.
 
@@ -113,6 +211,7 @@ def recommend(result: TuningResult, model: NarxMlp | Sequence[NarxMlp], *, pw0_u
     model : the ensemble the candidates were simulated on.
     pw0_us, pw_upper_us, duration_s : the controlled run's PW0, upper bound and length.
     margin : :data:`AGREEMENT_MARGIN`.
+    probes : :data:`PROBE_SETS` (0: the model's pick is among the tuner's candidates only).
 
     Returns
     -------
@@ -131,24 +230,39 @@ def recommend(result: TuningResult, model: NarxMlp | Sequence[NarxMlp], *, pw0_u
         evaluations += 1
         i_fb = len(candidates) - 1
     fallback = candidates[i_fb]
-    own = [i for i, c in enumerate(candidates) if not c.source]
-    i_pick = own[0] if own else i_fb
+    if fallback.source == INCUMBENT_SOURCE:
+        # later sessions: keep_incumbent chose between the tuner's best and the best run so
+        # far; the rule only checks that the members agree with a tuner's best that won
+        i_pick = next((i for i, c in enumerate(candidates) if not c.source), i_fb)
+    else:
+        n = len(candidates)
+        candidates, picked = _model_pick(result, candidates, fallback, model, pw0_us=pw0_us,
+                                         pw_upper_us=pw_upper_us, duration_s=duration_s,
+                                         margin=margin, probes=probes)
+        evaluations += len(candidates) - n
+        i_pick = i_fb if picked is None else picked
     pick = candidates[i_pick]
-    tracks = tracks_on_model(pick, result) if own else False
-    agree = models_agree(pick, fallback, margin=margin) if own else False
+    tracks = tracks_on_model(pick, result) if i_pick != i_fb else False
+    agree = models_agree(pick, fallback, margin=margin) if i_pick != i_fb else False
+    agreeing = members_agreeing(pick.member_rmse_deg, fallback.member_rmse_deg, margin=margin)
 
     if note.get("kept"):
         index, kind = i_fb, "incumbent"
         reason = (f"best run so far ({float(note['recorded_rmse_deg']):.1f} deg recorded): the "
                   f"models do not predict a clear gain over it")
-    elif tracks and agree:
+    elif agree and (tracks or not PICK_NEEDS_TRACKING):
         index, kind = i_pick, "model"
-        reason = (f"tuned gains: predicted {pick.rmse_deg:.1f} deg, the models agree it tracks "
-                  f"better than the fallback ({fallback.rmse_deg:.1f} deg)")
+        reason = (f"tuned gains: predicted {pick.rmse_deg:.1f} deg, the models agree "
+                  f"({agreeing} of {pick.members} predict it beats "
+                  f"{'the best run so far' if fallback.source == INCUMBENT_SOURCE else 'set 1'}"
+                  f", {fallback.rmse_deg:.1f} deg)")
+        if not tracks:
+            reason += ("; on the models it does not stay within 5 deg of the reference: "
+                       "expect loose tracking")
     else:
         index, kind = i_fb, "fallback"
         why = ("the patient's models do not agree that any tuned candidate beats it"
-               if tracks else "no tuned candidate tracks on the patient's models")
+               if not agree else "no tuned candidate tracks on the patient's models")
         if fallback.source == INCUMBENT_SOURCE:
             reason = (f"best run so far ({float(note['recorded_rmse_deg']):.1f} deg recorded): "
                       f"{why}, so the gains that already worked on this patient")

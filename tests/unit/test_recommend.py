@@ -14,6 +14,8 @@ from nmes.pipeline import rank_gains
 from nmes.recommend import (
     FALLBACK_GAINS,
     FALLBACK_SOURCE,
+    PICK_NEEDS_TRACKING,
+    PROBE_SOURCE,
     models_agree,
     recommend,
     recommended,
@@ -23,6 +25,7 @@ from nmes.tuning import INCUMBENT_SOURCE, Candidate, IgaSettings, TuningResult, 
 from tests.unit.test_simulation import first_order_model
 
 PW = {"pw0_us": 120.0, "pw_upper_us": 300.0, "duration_s": 10.0}
+RULE = {**PW, "probes": 0}  # the rule on the given candidates alone
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +67,7 @@ def test_the_models_pick_when_they_agree_and_it_tracks(models: list[NarxMlp],
                                                        fallback_rmse: list[float]) -> None:
     shell = _shell(models)
     good = _candidate(shell.t_s, shell.ref_deg.copy(), [r - 1.0 for r in fallback_rmse])
-    out = recommend(replace(shell, candidates=[good]), models, **PW)
+    out = recommend(replace(shell, candidates=[good]), models, **RULE)
     rec = out.settings["recommendation"]
     assert rec["kind"] == "model" and rec["index"] == 0
     assert rec["models_agree"] and rec["tracks_on_model"]
@@ -82,7 +85,7 @@ def test_the_fallback_when_one_member_disagrees(models: list[NarxMlp],
     # the first member says the pick beats the fallback, the second that it does not
     split = _candidate(shell.t_s, shell.ref_deg.copy(),
                        [fallback_rmse[0] - 1.0, fallback_rmse[1] + 0.5])
-    out = recommend(replace(shell, candidates=[split]), models, **PW)
+    out = recommend(replace(shell, candidates=[split]), models, **RULE)
     rec = out.settings["recommendation"]
     assert rec["kind"] == "fallback" and not rec["models_agree"] and rec["tracks_on_model"]
     assert out.candidates[rec["index"]].source == FALLBACK_SOURCE
@@ -90,16 +93,44 @@ def test_the_fallback_when_one_member_disagrees(models: list[NarxMlp],
     assert "empirical set 1" in rec["reason"] and "do not agree" in rec["reason"]
 
 
-def test_the_fallback_when_the_pick_does_not_track_on_the_models(
+def test_a_pick_that_does_not_track_on_the_models_is_said_so(
         models: list[NarxMlp], fallback_rmse: list[float]) -> None:
     shell = _shell(models)
     # every member predicts a lower RMSE, but the mean response sits 8 deg off the reference
     off = _candidate(shell.t_s, shell.ref_deg + 8.0, [r - 1.0 for r in fallback_rmse])
-    out = recommend(replace(shell, candidates=[off]), models, **PW)
+    out = recommend(replace(shell, candidates=[off]), models, **RULE)
     rec = out.settings["recommendation"]
-    assert rec["kind"] == "fallback" and rec["models_agree"] and not rec["tracks_on_model"]
-    assert recommended(out).source == FALLBACK_SOURCE
-    assert "no tuned candidate tracks" in rec["reason"]
+    assert not PICK_NEEDS_TRACKING  # measured: docs/tuning.md, "The recommendation"
+    assert rec["kind"] == "model" and rec["models_agree"] and not rec["tracks_on_model"]
+    assert "does not stay within 5 deg" in rec["reason"]
+
+
+def test_one_biased_member_of_four_does_not_veto(fallback_rmse: list[float]) -> None:
+    t = np.arange(3.0)
+    fb = _candidate(t, t, [5.0, 5.0, 5.0, 9.0])
+    # three members predict a gain; the fourth says 9.2 deg whatever the gains
+    assert models_agree(_candidate(t, t, [3.0, 3.5, 4.0, 9.2]), fb)
+    assert not models_agree(_candidate(t, t, [3.0, 5.5, 4.0, 9.2]), fb)  # two dissent
+
+
+def test_the_pick_is_the_lowest_predicted_rmse_the_models_agree_on(
+        models: list[NarxMlp], fallback_rmse: list[float]) -> None:
+    shell = _shell(models)
+    # the tuner's best by its cost first; the second predicts a lower RMSE on both members
+    first = _candidate(shell.t_s, shell.ref_deg.copy(), [r - 0.5 for r in fallback_rmse])
+    second = _candidate(shell.t_s, shell.ref_deg.copy(), [r - 1.5 for r in fallback_rmse],
+                        gains=(3.0, 3.0, 25.0, 5.0))
+    out = recommend(replace(shell, candidates=[first, second]), models, **RULE)
+    rec = out.settings["recommendation"]
+    assert rec["kind"] == "model" and out.candidates[rec["index"]] is second
+    # a probe set drawn in the box becomes the pick only if the members agree on it, on the
+    # reference path too
+    probed = recommend(replace(shell, candidates=[first]), models, **{**PW, "probes": 8})
+    rec = probed.settings["recommendation"]
+    picked = probed.candidates[rec["index"]]
+    assert picked.source in ("", PROBE_SOURCE)
+    if picked.source == PROBE_SOURCE:
+        assert models_agree(picked, probed.candidates[1]) and picked.rmse_deg < first.rmse_deg
 
 
 def test_the_incumbent_when_kept_and_as_the_fallback(models: list[NarxMlp],
@@ -110,7 +141,7 @@ def test_the_incumbent_when_kept_and_as_the_fallback(models: list[NarxMlp],
     tuned = _candidate(shell.t_s, shell.ref_deg.copy(), [1.0, 1.0])
     note = {"kept": True, "recorded_rmse_deg": 3.1}
     kept = recommend(replace(shell, candidates=[inc, tuned], settings={"incumbent": note}),
-                     models, **PW)
+                     models, **RULE)
     rec = kept.settings["recommendation"]
     assert rec["kind"] == "incumbent" and rec["index"] == 0
     assert len(kept.candidates) == 2  # the incumbent is the fallback: nothing appended
@@ -119,7 +150,7 @@ def test_the_incumbent_when_kept_and_as_the_fallback(models: list[NarxMlp],
     # incumbent: back to the best run so far
     doubtful = _candidate(shell.t_s, shell.ref_deg.copy(), [2.0, 3.5])
     out = recommend(replace(shell, candidates=[doubtful, inc],
-                            settings={"incumbent": {**note, "kept": False}}), models, **PW)
+                            settings={"incumbent": {**note, "kept": False}}), models, **RULE)
     rec = out.settings["recommendation"]
     assert rec["kind"] == "fallback" and rec["index"] == 1
     assert recommended(out).gains.as_tuple() == inc_gains and len(out.candidates) == 2
@@ -148,11 +179,13 @@ def test_rank_gains_recommends_and_lists_the_fallback(models: list[NarxMlp]) -> 
                                                          complete_generations=2))
     rec = out.settings["recommendation"]
     assert rec["kind"] in ("model", "fallback")
-    assert [c.source for c in out.candidates].count(FALLBACK_SOURCE) == 1
-    assert out.candidates[-1].gains.as_tuple() == FALLBACK_GAINS
+    sources = [c.source for c in out.candidates]
+    assert sources.count(FALLBACK_SOURCE) == 1
+    assert out.candidates[sources.index(FALLBACK_SOURCE)].gains.as_tuple() == FALLBACK_GAINS
     assert recommended(out) is out.candidates[rec["index"]]
     # the stored judgement is the clinic's
-    pick = out.candidates[0]
+    pick = out.candidates[rec["index"]] if rec["kind"] == "model" else out.candidates[0]
     assert rec["tracks_on_model"] == model_tracking(out.t_s, out.ref_deg, pick.angle_deg,
                                                     "sine").tracks
-    assert out.to_dict()["candidates"][-1]["source"] == FALLBACK_SOURCE
+    assert out.to_dict()["candidates"][sources.index(FALLBACK_SOURCE)]["source"] == \
+        FALLBACK_SOURCE
