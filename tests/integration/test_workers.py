@@ -120,7 +120,11 @@ def test_first_session_path_starts_when_the_identification_run_is_stored(stack: 
         tunings = modeling.list_tuning_results(db, session_id=session_id)
         assert sorted(t.reference for t in tunings) == ["sine", "step"]
         assert all(t.settings["preset"] == "first-session" for t in tunings)
-        assert all(len(t.candidates) == 6 for t in tunings)  # Ng = 6 (SPEC 5)
+        for t in tunings:  # Ng = 6 (SPEC 5), the recommendation's fallback (and probe pick)
+            sources = [c.get("source", "") for c in t.candidates]
+            assert sources.count("") == 6 and sources.count("fallback") == 1
+            rec = t.settings["settings"]["recommendation"]
+            assert rec["kind"] in ("model", "fallback") and 0 <= rec["index"] < len(sources)
         mv = modeling.get_model_version(db, model_id=done.result["model_version_id"])
         assert modeling.model_lineage(db, model_id=mv.id) == [run.id]
         # the clinician can pick from them at the tuning step

@@ -13,6 +13,7 @@ import pytest
 
 from nmes.metrics import (
     avstd_op_deg,
+    model_tracking,
     mse,
     pearson_corr,
     r2_score,
@@ -167,3 +168,27 @@ def test_identification_metrics() -> None:
 def test_mismatched_lengths_raise() -> None:
     with pytest.raises(ValueError, match="one length"):
         rmse_deg([1.0, 2.0], [1.0])
+
+
+def test_model_tracking_is_the_clinics_judgement() -> None:
+    t = np.arange(0.0, 60.0, 0.005)
+    ref = sine_deg(t)
+    assert model_tracking(t, ref, ref, "sine").tracks is True
+    # a flat 22 deg answer to the 10-40 deg sine touches the band twice per period: no
+    flat = model_tracking(t, ref, np.full_like(t, 22.0), "sine")
+    assert flat.tracks is False and flat.in_band_fraction is not None
+    assert flat.in_band_fraction < 0.8
+    # 4 deg off everywhere is inside the band; 6 deg off never is (NC: no TEC)
+    assert model_tracking(t, ref, ref + 4.0, "sine").model_rmse_deg == pytest.approx(4.0)
+    assert model_tracking(t, ref, ref + 4.0, "sine").tracks
+    off = model_tracking(t, ref, ref + 6.0, "sine")
+    assert off.tracks is False and off.model_tec_s is None
+    # the transient is skipped: a start 10 deg off for 2 s still tracks
+    late = ref + np.where(t < 2.0, 10.0, 0.0)
+    assert model_tracking(t, ref, late, "sine").tracks
+    # a diverged model does not track; nothing stored (or another length) is no judgement
+    diverged = model_tracking(t.tolist(), ref.tolist(), [None, *ref[1:].tolist()], "sine")
+    assert diverged.tracks is False and diverged.in_band_fraction == 0.0
+    assert model_tracking(t, ref, None, "sine").tracks is None
+    assert model_tracking(t, ref, ref[:-1], "sine").to_dict() == {
+        "tracks": None, "in_band_fraction": None, "model_tec_s": None, "model_rmse_deg": None}
