@@ -52,16 +52,19 @@ closed-loop identification segment runs them on every patient (:data:`nmes.trust
 and they are the trust region's centre; what a first session runs when the models do not vouch
 for their own pick."""
 
-AGREEMENT_MARGIN = 0.0
-"""The share of the fallback's simulated RMSE by which every member must predict the model's
-pick to beat it for the models to agree (docs/tuning.md, "The recommendation")."""
+AGREEMENT_Z = 1.0
+"""The models agree that a gain set beats the fallback when their mean predicted gain in RMSE
+is more than this many times their spread (:func:`predicted_gain`). Chosen on the design
+seeds (docs/tuning.md, "The recommendation"): "every member predicts a gain" (or all but one)
+let through gain sets that oscillated on a HillKnee (2.4x set 1's RMSE), whose members
+agreed on the sign but spread by 2-3 deg; 1.0 stopped them and kept the picks that worked."""
 
-PROBE_SETS = 48
+PROBE_SETS = 16
 """Gain sets drawn uniformly in the tuning's box and judged on the models beside the tuner's
 candidates (fast path, every member): the IGA ranks by its cost, whose PW-variation and
 transient terms rank gain sets on the patient worse than the members' simulated RMSE does
 (docs/study.md, the ranking check), so the model's pick is chosen from a wider pool by that
-RMSE. About 0.03 s per reference (docs/tuning.md)."""
+RMSE. 16, as measured on the design seeds (docs/tuning.md); about 0.01 s per reference."""
 
 PROBE_SOURCE = "probe"
 """``source`` of a probe set that became the model's pick (appended, on the reference path)."""
@@ -71,11 +74,6 @@ PICK_NEEDS_TRACKING = False
 the members' agreement, to be recommended. No: on the design seeds the SCI sine tracks on no
 model, and the models' pick there still beat set 1 on the plant (docs/tuning.md, "The
 recommendation"); the judgement is stored and the reason says it."""
-
-DISSENTING_MEMBERS = 1
-"""Members (of 3 or more) that may predict no gain over the fallback while the models still
-agree: one member biased on every gain set (a constant offset of several deg, seen on the
-design seeds) must not veto what the others agree on."""
 
 KINDS = ("model", "incumbent", "fallback")
 
@@ -105,35 +103,30 @@ def tracks_on_model(candidate: Candidate, result: TuningResult) -> bool:
                                result.reference).tracks)
 
 
-def members_agreeing(member_rmse_deg: Sequence[float] | np.ndarray,
-                     fallback_rmse_deg: Sequence[float] | np.ndarray, *,
-                     margin: float = AGREEMENT_MARGIN) -> int:
-    """How many members predict a lower RMSE than the fallback's on that member (by ``margin``
-    of the fallback's); 0 when a member diverged on either or the lengths differ."""
+def predicted_gain(member_rmse_deg: Sequence[float] | np.ndarray,
+                   fallback_rmse_deg: Sequence[float] | np.ndarray) -> float:
+    """How much the models' prediction favours a gain set over the fallback, in units of
+    their disagreement: (mean of the fallback's members' RMSE - mean of the set's) /
+    sqrt(variance over the members of the set's + of the fallback's). -inf when a member
+    diverged on either or the RMSE per member is unknown; +-inf for a gain without spread."""
     mine, theirs = np.asarray(member_rmse_deg, float), np.asarray(fallback_rmse_deg, float)
     if mine.size == 0 or mine.shape != theirs.shape or not (
             np.isfinite(mine).all() and np.isfinite(theirs).all()):
-        return 0
-    return int(np.sum(mine < (1.0 - margin) * theirs))
-
-
-def agreement_needed(members: int) -> int:
-    """Members that must predict a gain for the models to agree: all but
-    :data:`DISSENTING_MEMBERS` (all of them with fewer than 3 members)."""
-    return members if members < 3 else members - DISSENTING_MEMBERS
+        return -math.inf
+    gain = float(theirs.mean() - mine.mean())
+    spread = float(np.sqrt(mine.var() + theirs.var()))
+    if spread == 0.0:
+        return math.copysign(math.inf, gain) if gain else 0.0
+    return gain / spread
 
 
 def models_agree(candidate: Candidate, fallback: Candidate, *,
-                 margin: float = AGREEMENT_MARGIN) -> bool:
-    """Whether the members agree that ``candidate`` tracks better than ``fallback``: at least
-    :func:`agreement_needed` of them predict it a lower simulated RMSE (each on its own
-    prediction of the fallback: a member biased on every gain set still orders them).
-
-    False when a member diverged on either, or the RMSE per member is unknown.
-    """
-    k = len(candidate.member_rmse_deg)
-    return k > 0 and members_agreeing(candidate.member_rmse_deg, fallback.member_rmse_deg,
-                                      margin=margin) >= agreement_needed(k)
+                 z: float = AGREEMENT_Z) -> bool:
+    """Whether the models agree that ``candidate`` tracks better than ``fallback``: the
+    members' mean predicted gain in RMSE exceeds ``z`` times their spread
+    (:func:`predicted_gain`). False when a member diverged on either, or the RMSE per member
+    is unknown."""
+    return predicted_gain(candidate.member_rmse_deg, fallback.member_rmse_deg) > z
 
 
 @dataclass(frozen=True)
@@ -159,7 +152,7 @@ def _probe_pool(result: TuningResult, models: list[NarxMlp], n: int, *, pw0_us: 
 
 def _model_pick(result: TuningResult, candidates: list[Candidate], fallback: Candidate,
                 model: NarxMlp | Sequence[NarxMlp], *, pw0_us: float, pw_upper_us: float,
-                duration_s: float | None, margin: float,
+                duration_s: float | None, z: float,
                 probes: int) -> tuple[list[Candidate], int | None]:
     """The candidates (a probe set appended when it is the pick) and the model's pick's index
     (None when the tuner found nothing): of the tuner's candidates and ``probes`` sets drawn
@@ -169,14 +162,13 @@ def _model_pick(result: TuningResult, candidates: list[Candidate], fallback: Can
     if not own:
         return candidates, None
     agreeing = [(float(np.mean(c.member_rmse_deg)), i) for i, c in enumerate(candidates)
-                if not c.source and models_agree(c, fallback, margin=margin)]
+                if not c.source and models_agree(c, fallback, z=z)]
     best = min(agreeing) if agreeing else None
     if probes > 0:
         pool = _probe_pool(result, as_models(model), probes, pw0_us=pw0_us,
                            pw_upper_us=pw_upper_us, duration_s=duration_s)
-        need = agreement_needed(pool.member_rmse_deg.shape[0])
-        ok = [j for j in range(probes) if members_agreeing(
-            pool.member_rmse_deg[:, j], fallback.member_rmse_deg, margin=margin) >= need]
+        ok = [j for j in range(probes) if predicted_gain(
+            pool.member_rmse_deg[:, j], fallback.member_rmse_deg) > z]
         if ok:
             j = min(ok, key=lambda j: float(np.mean(pool.member_rmse_deg[:, j])))
             if best is None or float(np.mean(pool.member_rmse_deg[:, j])) < best[0]:
@@ -184,7 +176,7 @@ def _model_pick(result: TuningResult, candidates: list[Candidate], fallback: Can
                                             pw_upper_us=pw_upper_us, duration_s=duration_s,
                                             source=PROBE_SOURCE)
                 # the fast path chose it; the reference path must still say the models agree
-                if models_agree(probe, fallback, margin=margin):
+                if models_agree(probe, fallback, z=z):
                     return [*candidates, probe], len(candidates)
     return candidates, (own[0] if best is None else best[1])
 
@@ -200,7 +192,7 @@ def _gains_text(c: Candidate) -> str:
 
 def recommend(result: TuningResult, model: NarxMlp | Sequence[NarxMlp], *, pw0_us: float,
               pw_upper_us: float, duration_s: float | None = None,
-              margin: float = AGREEMENT_MARGIN, probes: int = PROBE_SETS) -> TuningResult:
+              z: float = AGREEMENT_Z, probes: int = PROBE_SETS) -> TuningResult:
     """The tuning with its recommendation (see the module notes), and the fallback among its
     candidates.
 
@@ -210,7 +202,7 @@ def recommend(result: TuningResult, model: NarxMlp | Sequence[NarxMlp], *, pw0_u
         patient has a safe run (its ``settings["incumbent"]``).
     model : the ensemble the candidates were simulated on.
     pw0_us, pw_upper_us, duration_s : the controlled run's PW0, upper bound and length.
-    margin : :data:`AGREEMENT_MARGIN`.
+    z : :data:`AGREEMENT_Z`.
     probes : :data:`PROBE_SETS` (0: the model's pick is among the tuner's candidates only).
 
     Returns
@@ -238,13 +230,12 @@ def recommend(result: TuningResult, model: NarxMlp | Sequence[NarxMlp], *, pw0_u
         n = len(candidates)
         candidates, picked = _model_pick(result, candidates, fallback, model, pw0_us=pw0_us,
                                          pw_upper_us=pw_upper_us, duration_s=duration_s,
-                                         margin=margin, probes=probes)
+                                         z=z, probes=probes)
         evaluations += len(candidates) - n
         i_pick = i_fb if picked is None else picked
     pick = candidates[i_pick]
     tracks = tracks_on_model(pick, result) if i_pick != i_fb else False
-    agree = models_agree(pick, fallback, margin=margin) if i_pick != i_fb else False
-    agreeing = members_agreeing(pick.member_rmse_deg, fallback.member_rmse_deg, margin=margin)
+    agree = models_agree(pick, fallback, z=z) if i_pick != i_fb else False
 
     if note.get("kept"):
         index, kind = i_fb, "incumbent"
@@ -252,10 +243,10 @@ def recommend(result: TuningResult, model: NarxMlp | Sequence[NarxMlp], *, pw0_u
                   f"models do not predict a clear gain over it")
     elif agree and (tracks or not PICK_NEEDS_TRACKING):
         index, kind = i_pick, "model"
-        reason = (f"tuned gains: predicted {pick.rmse_deg:.1f} deg, the models agree "
-                  f"({agreeing} of {pick.members} predict it beats "
-                  f"{'the best run so far' if fallback.source == INCUMBENT_SOURCE else 'set 1'}"
-                  f", {fallback.rmse_deg:.1f} deg)")
+        versus = "the best run so far" if fallback.source == INCUMBENT_SOURCE else "set 1"
+        reason = (f"tuned gains: predicted {pick.rmse_deg:.1f} deg, the models agree (they "
+                  f"predict {fallback.rmse_deg:.1f} deg for {versus}, a gain larger than "
+                  f"their disagreement)")
         if not tracks:
             reason += ("; on the models it does not stay within 5 deg of the reference: "
                        "expect loose tracking")

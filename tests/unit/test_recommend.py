@@ -12,11 +12,13 @@ from nmes.metrics import model_tracking
 from nmes.narx import NarxMlp
 from nmes.pipeline import rank_gains
 from nmes.recommend import (
+    AGREEMENT_Z,
     FALLBACK_GAINS,
     FALLBACK_SOURCE,
     PICK_NEEDS_TRACKING,
     PROBE_SOURCE,
     models_agree,
+    predicted_gain,
     recommend,
     recommended,
 )
@@ -59,6 +61,11 @@ def _candidate(result_t: np.ndarray, angle: np.ndarray, member_rmse: list[float]
                      source=source)
 
 
+def _better(fallback_rmse: list[float], by_deg: float) -> list[float]:
+    """Member RMSEs that agree on a gain of ``by_deg`` over the fallback (no spread)."""
+    return [float(np.mean(fallback_rmse)) - by_deg] * len(fallback_rmse)
+
+
 def _shell(models: list[NarxMlp]) -> TuningResult:
     return _result(models, [])
 
@@ -66,7 +73,7 @@ def _shell(models: list[NarxMlp]) -> TuningResult:
 def test_the_models_pick_when_they_agree_and_it_tracks(models: list[NarxMlp],
                                                        fallback_rmse: list[float]) -> None:
     shell = _shell(models)
-    good = _candidate(shell.t_s, shell.ref_deg.copy(), [r - 1.0 for r in fallback_rmse])
+    good = _candidate(shell.t_s, shell.ref_deg.copy(), _better(fallback_rmse, 3.0))
     out = recommend(replace(shell, candidates=[good]), models, **RULE)
     rec = out.settings["recommendation"]
     assert rec["kind"] == "model" and rec["index"] == 0
@@ -79,12 +86,12 @@ def test_the_models_pick_when_they_agree_and_it_tracks(models: list[NarxMlp],
     assert out.reference_evaluations == 1 and "predicted" in rec["reason"]
 
 
-def test_the_fallback_when_one_member_disagrees(models: list[NarxMlp],
-                                                fallback_rmse: list[float]) -> None:
+def test_the_fallback_when_the_models_disagree(models: list[NarxMlp],
+                                               fallback_rmse: list[float]) -> None:
     shell = _shell(models)
-    # the first member says the pick beats the fallback, the second that it does not
-    split = _candidate(shell.t_s, shell.ref_deg.copy(),
-                       [fallback_rmse[0] - 1.0, fallback_rmse[1] + 0.5])
+    # the members' mean predicts a gain of 1 deg, but they spread by 2 deg around it
+    mean_fb = float(np.mean(fallback_rmse))
+    split = _candidate(shell.t_s, shell.ref_deg.copy(), [mean_fb - 3.0, mean_fb + 1.0])
     out = recommend(replace(shell, candidates=[split]), models, **RULE)
     rec = out.settings["recommendation"]
     assert rec["kind"] == "fallback" and not rec["models_agree"] and rec["tracks_on_model"]
@@ -97,7 +104,7 @@ def test_a_pick_that_does_not_track_on_the_models_is_said_so(
         models: list[NarxMlp], fallback_rmse: list[float]) -> None:
     shell = _shell(models)
     # every member predicts a lower RMSE, but the mean response sits 8 deg off the reference
-    off = _candidate(shell.t_s, shell.ref_deg + 8.0, [r - 1.0 for r in fallback_rmse])
+    off = _candidate(shell.t_s, shell.ref_deg + 8.0, _better(fallback_rmse, 3.0))
     out = recommend(replace(shell, candidates=[off]), models, **RULE)
     rec = out.settings["recommendation"]
     assert not PICK_NEEDS_TRACKING  # measured: docs/tuning.md, "The recommendation"
@@ -105,20 +112,26 @@ def test_a_pick_that_does_not_track_on_the_models_is_said_so(
     assert "does not stay within 5 deg" in rec["reason"]
 
 
-def test_one_biased_member_of_four_does_not_veto(fallback_rmse: list[float]) -> None:
+def test_agreement_is_a_gain_larger_than_the_members_spread() -> None:
     t = np.arange(3.0)
-    fb = _candidate(t, t, [5.0, 5.0, 5.0, 9.0])
-    # three members predict a gain; the fourth says 9.2 deg whatever the gains
-    assert models_agree(_candidate(t, t, [3.0, 3.5, 4.0, 9.2]), fb)
-    assert not models_agree(_candidate(t, t, [3.0, 5.5, 4.0, 9.2]), fb)  # two dissent
+    fb = _candidate(t, t, [5.0, 5.0, 5.0, 6.0])
+    # every member predicts a gain, of 1.5 deg on average, but they spread by 2 deg: the sign
+    # alone is not agreement (a HillKnee of the design seeds oscillated on such a pick)
+    assert not models_agree(_candidate(t, t, [1.0, 3.0, 4.5, 5.9]), fb)
+    assert predicted_gain([1.0, 3.0, 4.5, 5.9], [5.0, 5.0, 5.0, 6.0]) < AGREEMENT_Z
+    # one member biased on every gain set moves both alike: a clear gain still agrees
+    assert models_agree(_candidate(t, t, [3.0, 3.2, 3.1, 9.0]),
+                        _candidate(t, t, [5.0, 5.2, 5.1, 10.0]), z=0.5)
+    assert models_agree(_candidate(t, t, [2.0, 2.1, 2.0, 2.9]), fb)
 
 
+@pytest.mark.slow  # the probe sets on the fast path (its kernel's first call)
 def test_the_pick_is_the_lowest_predicted_rmse_the_models_agree_on(
         models: list[NarxMlp], fallback_rmse: list[float]) -> None:
     shell = _shell(models)
     # the tuner's best by its cost first; the second predicts a lower RMSE on both members
-    first = _candidate(shell.t_s, shell.ref_deg.copy(), [r - 0.5 for r in fallback_rmse])
-    second = _candidate(shell.t_s, shell.ref_deg.copy(), [r - 1.5 for r in fallback_rmse],
+    first = _candidate(shell.t_s, shell.ref_deg.copy(), _better(fallback_rmse, 2.0))
+    second = _candidate(shell.t_s, shell.ref_deg.copy(), _better(fallback_rmse, 3.0),
                         gains=(3.0, 3.0, 25.0, 5.0))
     out = recommend(replace(shell, candidates=[first, second]), models, **RULE)
     rec = out.settings["recommendation"]
@@ -159,11 +172,10 @@ def test_the_incumbent_when_kept_and_as_the_fallback(models: list[NarxMlp],
 
 def test_agreement_needs_every_member_finite() -> None:
     t = np.arange(3.0)
-    pick = _candidate(t, t, [1.0, float("nan")])
     fb = _candidate(t, t, [5.0, 5.0])
-    assert not models_agree(pick, fb)
-    assert models_agree(_candidate(t, t, [1.0, 4.9]), fb)
-    assert not models_agree(_candidate(t, t, [1.0, 4.9]), fb, margin=0.1)
+    assert not models_agree(_candidate(t, t, [1.0, float("nan")]), fb)
+    assert models_agree(_candidate(t, t, [1.0, 1.0]), fb)
+    assert not models_agree(_candidate(t, t, [5.0, 5.0]), fb)  # no gain
     assert not models_agree(_candidate(t, t, []), _candidate(t, t, []))
 
 
