@@ -6,20 +6,23 @@ tuning job and the in-silico study (both reach it through :func:`nmes.pipeline.r
 
 - **incumbent**: the patient's best safe run stayed first (the models did not predict a clear
   gain over it): run it again.
-- **model**: the model's pick (the tuner's candidate of lowest cost) *tracks on the models*
-  (:func:`nmes.metrics.model_tracking` of the members' mean response, as the clinic's page
-  judges it) and *the models agree* it beats the fallback: every member of the ensemble
-  predicts a lower RMSE for it than for the fallback gains, each by at least
-  :data:`AGREEMENT_MARGIN` of the fallback's (a relative test: a member biased on every gain
-  set still orders them).
+- **model**: the model's pick, when *the models agree* it beats the fallback: the members'
+  mean predicted RMSE gain over the fallback exceeds :data:`AGREEMENT_Z` times their spread
+  (:func:`predicted_gain`). Without a best run so far, the pick is the gain set of lowest
+  members' mean simulated RMSE among the tuner's candidates and :data:`PROBE_SETS` sets drawn
+  in the tuning's box, of those the models agree on; with one, it is the tuner's best that
+  :func:`~nmes.tuning.keep_incumbent` let replace it.
 - **fallback**: otherwise, the gains known to be safe and good: the incumbent when the patient
-  has one, else :data:`FALLBACK_GAINS` (the protocol's conservative set), which
-  :func:`recommend` appends to the candidates, simulated on the models like the others
-  (``source`` :data:`FALLBACK_SOURCE`).
+  has one, else :data:`FALLBACK_GAINS` (the protocol's conservative set, the paper's first
+  empirical set), which :func:`recommend` appends to the candidates, simulated on the models
+  like the others (``source`` :data:`FALLBACK_SOURCE`).
 
-The result's ``settings["recommendation"]`` holds the candidate's ``index``, the ``kind``, a
-``reason`` in a clinician's words, the ``predicted_rmse_deg`` (the members' mean simulated RMSE)
-and the two judgements of the model's pick (``models_agree``, ``tracks_on_model``).
+Whether the pick *tracks on the models* (:func:`nmes.metrics.model_tracking` of the members'
+mean response, the clinic page's judgement) is stored and said in the reason, not required
+(:data:`PICK_NEEDS_TRACKING`). The result's ``settings["recommendation"]`` holds the
+candidate's ``index``, the ``kind``, a ``reason`` in a clinician's words, the
+``predicted_rmse_deg`` (the members' mean simulated RMSE) and the two judgements of the
+model's pick (``models_agree``, ``tracks_on_model``).
 """
 
 from __future__ import annotations
@@ -34,13 +37,11 @@ import numpy as np
 from nmes import paper
 from nmes.metrics import model_tracking
 from nmes.narx import NarxMlp
-from nmes.simulation import result_cost, simulate_closed_loop, transient_s_of
 from nmes.tuning import (
     INCUMBENT_SOURCE,
     Candidate,
     TuningResult,
-    as_models,
-    simulated_candidate,
+    simulated_candidates,
 )
 
 FALLBACK_SOURCE = "fallback"
@@ -64,10 +65,11 @@ PROBE_SETS = 16
 candidates (fast path, every member): the IGA ranks by its cost, whose PW-variation and
 transient terms rank gain sets on the patient worse than the members' simulated RMSE does
 (docs/study.md, the ranking check), so the model's pick is chosen from a wider pool by that
-RMSE. 16, as measured on the design seeds (docs/tuning.md); about 0.01 s per reference."""
+RMSE. 16, as measured on the design seeds (docs/tuning.md); simulated on the reference path
+in the fallback's pass."""
 
 PROBE_SOURCE = "probe"
-"""``source`` of a probe set that became the model's pick (appended, on the reference path)."""
+"""``source`` of a probe set that became the model's pick (appended to the candidates)."""
 
 PICK_NEEDS_TRACKING = False
 """Whether the model's pick must also track on the models (:func:`tracks_on_model`), besides
@@ -129,56 +131,30 @@ def models_agree(candidate: Candidate, fallback: Candidate, *,
     return predicted_gain(candidate.member_rmse_deg, fallback.member_rmse_deg) > z
 
 
-@dataclass(frozen=True)
-class _Pool:
-    """Gain sets judged on the models: per-member RMSE (K, B)."""
-
-    genes: np.ndarray
-    member_rmse_deg: np.ndarray
-
-
-def _probe_pool(result: TuningResult, models: list[NarxMlp], n: int, *, pw0_us: float,
-                pw_upper_us: float, duration_s: float | None) -> _Pool:
-    """``n`` gain sets drawn uniformly in the tuning's box (seeded by the tuning's seed), on
-    the fast path of every member."""
+def probe_gains(result: TuningResult, n: int) -> np.ndarray:
+    """``n`` gain sets (n, 4) drawn uniformly in the tuning's box, seeded by its seed."""
     rng = np.random.default_rng(np.random.SeedSequence([int(result.seed), 29]))
-    genes = result.box.sample(rng, n)
-    transient = transient_s_of(result.reference)
-    rmse = np.stack([result_cost(simulate_closed_loop(
-        m, genes, result.reference, result.condition, pw0_us=pw0_us, pw_upper_us=pw_upper_us,
-        duration_s=duration_s, fast=True), transient).rmse_deg for m in models])
-    return _Pool(genes, rmse)
+    return result.box.sample(rng, n)
 
 
-def _model_pick(result: TuningResult, candidates: list[Candidate], fallback: Candidate,
-                model: NarxMlp | Sequence[NarxMlp], *, pw0_us: float, pw_upper_us: float,
-                duration_s: float | None, z: float,
-                probes: int) -> tuple[list[Candidate], int | None]:
+def _model_pick(candidates: list[Candidate], fallback: Candidate, probes: list[Candidate], *,
+                z: float) -> tuple[list[Candidate], int | None]:
     """The candidates (a probe set appended when it is the pick) and the model's pick's index
-    (None when the tuner found nothing): of the tuner's candidates and ``probes`` sets drawn
-    in the box, the lowest members' mean simulated RMSE among those the members agree beat
-    the fallback; the tuner's best when none does."""
+    (None when the tuner found nothing): of the tuner's candidates and the probe sets, the
+    lowest members' mean simulated RMSE among those the models agree beat the fallback; the
+    tuner's best when none does."""
     own = [i for i, c in enumerate(candidates) if not c.source]
     if not own:
         return candidates, None
-    agreeing = [(float(np.mean(c.member_rmse_deg)), i) for i, c in enumerate(candidates)
-                if not c.source and models_agree(c, fallback, z=z)]
-    best = min(agreeing) if agreeing else None
-    if probes > 0:
-        pool = _probe_pool(result, as_models(model), probes, pw0_us=pw0_us,
-                           pw_upper_us=pw_upper_us, duration_s=duration_s)
-        ok = [j for j in range(probes) if predicted_gain(
-            pool.member_rmse_deg[:, j], fallback.member_rmse_deg) > z]
-        if ok:
-            j = min(ok, key=lambda j: float(np.mean(pool.member_rmse_deg[:, j])))
-            if best is None or float(np.mean(pool.member_rmse_deg[:, j])) < best[0]:
-                probe = simulated_candidate(result, model, pool.genes[j], pw0_us=pw0_us,
-                                            pw_upper_us=pw_upper_us, duration_s=duration_s,
-                                            source=PROBE_SOURCE)
-                # the fast path chose it; the reference path must still say the models agree
-                if models_agree(probe, fallback, z=z):
-                    return [*candidates, probe], len(candidates)
-    return candidates, (own[0] if best is None else best[1])
+    pool = [(float(np.mean(c.member_rmse_deg)), i, c)
+            for i, c in enumerate([*(candidates[i] for i in own), *probes])
+            if models_agree(c, fallback, z=z)]
+    if not pool:
+        return candidates, own[0]
+    _, k, best = min(pool, key=lambda p: (p[0], p[1]))
+    if k < len(own):
+        return candidates, own[k]
+    return [*candidates, best], len(candidates)
 
 
 def _finite(x: float) -> float | None:
@@ -215,23 +191,22 @@ def recommend(result: TuningResult, model: NarxMlp | Sequence[NarxMlp], *, pw0_u
     note = result.settings.get("incumbent") or {}
     evaluations = result.reference_evaluations
     i_fb = next((i for i, c in enumerate(candidates) if c.source == INCUMBENT_SOURCE), None)
-    if i_fb is None:
-        candidates.append(simulated_candidate(result, model, FALLBACK_GAINS, pw0_us=pw0_us,
-                                              pw_upper_us=pw_upper_us, duration_s=duration_s,
-                                              source=FALLBACK_SOURCE))
-        evaluations += 1
-        i_fb = len(candidates) - 1
-    fallback = candidates[i_fb]
-    if fallback.source == INCUMBENT_SOURCE:
+    if i_fb is not None:
         # later sessions: keep_incumbent chose between the tuner's best and the best run so
-        # far; the rule only checks that the members agree with a tuner's best that won
+        # far (the fallback); the rule only checks that the models agree with a best that won
+        fallback = candidates[i_fb]
         i_pick = next((i for i, c in enumerate(candidates) if not c.source), i_fb)
     else:
-        n = len(candidates)
-        candidates, picked = _model_pick(result, candidates, fallback, model, pw0_us=pw0_us,
-                                         pw_upper_us=pw_upper_us, duration_s=duration_s,
-                                         z=z, probes=probes)
-        evaluations += len(candidates) - n
+        # the fallback and the probe sets in one pass of the reference path
+        probe = probe_gains(result, probes)
+        sims = simulated_candidates(result, model, np.vstack([FALLBACK_GAINS, probe]),
+                                    pw0_us=pw0_us, pw_upper_us=pw_upper_us,
+                                    duration_s=duration_s, source=PROBE_SOURCE)
+        fallback = replace(sims[0], source=FALLBACK_SOURCE)
+        candidates.append(fallback)
+        i_fb = len(candidates) - 1
+        evaluations += len(sims)
+        candidates, picked = _model_pick(candidates, fallback, sims[1:], z=z)
         i_pick = i_fb if picked is None else picked
     pick = candidates[i_pick]
     tracks = tracks_on_model(pick, result) if i_pick != i_fb else False

@@ -929,20 +929,30 @@ INCUMBENT_SOURCE = "incumbent"
 """``source`` of the candidate that is the patient's best safe run (:func:`keep_incumbent`)."""
 
 
-def simulated_candidate(result: TuningResult, model: NarxMlp | Sequence[NarxMlp],
-                        gains: Sequence[float], *, pw0_us: float, pw_upper_us: float,
-                        duration_s: float | None = None, source: str = "") -> Candidate:
-    """A gain set the tuner did not find, as a candidate of ``result``: simulated on the
-    models' reference path with the tuning's own cost settings (box, PW-variation weight, k),
-    so its cost, RMSE and spread compare with the tuner's candidates; ``source`` marks it."""
-    genes = np.asarray([gains], dtype=np.float64)
+def simulated_candidates(result: TuningResult, model: NarxMlp | Sequence[NarxMlp],
+                         gains: npt.ArrayLike, *, pw0_us: float, pw_upper_us: float,
+                         duration_s: float | None = None, source: str = "") -> list[Candidate]:
+    """Gain sets (B, 4) the tuner did not find, as candidates of ``result``: simulated in one
+    pass on the models' reference path with the tuning's own cost settings (box, PW-variation
+    weight, k), so their costs, RMSE and spread compare with the tuner's candidates;
+    ``source`` marks them. One pass costs about as much for B gain sets as for one."""
+    genes = np.atleast_2d(np.asarray(gains, dtype=np.float64))
     sim = simulate_gains(model, genes, result.reference, result.condition, pw0_us=pw0_us,
                          pw_upper_us=pw_upper_us, duration_s=duration_s, box=result.box,
                          pw_variation_weight=float(result.settings.get(
                              "pw_variation_weight", PW_VARIATION_WEIGHT_DEG)),
                          uncertainty_k=float(result.settings.get(
                              "uncertainty_k", UNCERTAINTY_K)))
-    return replace(_candidates(sim, genes, sim.cost)[0], source=source)
+    return [replace(c, source=source) for c in _candidates(sim, genes, sim.cost)]
+
+
+def simulated_candidate(result: TuningResult, model: NarxMlp | Sequence[NarxMlp],
+                        gains: Sequence[float], *, pw0_us: float, pw_upper_us: float,
+                        duration_s: float | None = None, source: str = "") -> Candidate:
+    """One gain set as a candidate of ``result`` (:func:`simulated_candidates`)."""
+    return simulated_candidates(result, model, [gains], pw0_us=pw0_us,
+                                pw_upper_us=pw_upper_us, duration_s=duration_s,
+                                source=source)[0]
 
 
 def keep_incumbent(result: TuningResult, model: NarxMlp | Sequence[NarxMlp],
