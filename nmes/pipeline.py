@@ -44,7 +44,7 @@ from nmes.identification.ensemble import (
     ensemble_report,
     train_ensemble,
 )
-from nmes.recommend import recommend, recommended
+from nmes.recommend import extra_gains, recommend, recommended
 from nmes.recordings import Recording
 from nmes.trust import best_safe_run, tuning_box
 from nmes.tuning import (
@@ -202,11 +202,14 @@ def rank_gains(model: ModelEnsemble | TrainedModel, *, reference: str, condition
     (``settings["recommendation"]``: the model's pick, the incumbent or the fallback, which
     it appends to the candidates when it is not the incumbent).
     """
+    incumbent = best_safe_run(evidence)
+    # without a best run so far the recommendation judges the fallback and its probe sets:
+    # simulated in the tuner's reference pass (one pass costs about as much as B gain sets)
+    extra = extra_gains(box, int(seed)) if incumbent is None else None
     result = tune_iga(model.narx, reference, condition, pw0_us=float(rho_min_us),
                       pw_upper_us=float(pw_upper_us), preset=preset, seed=int(seed),
                       duration_s=duration_s, box=box,
-                      uncertainty_k=uncertainty_k, progress=progress)
-    incumbent = best_safe_run(evidence)
+                      uncertainty_k=uncertainty_k, progress=progress, extra_gains=extra)
     if incumbent is not None:
         result = keep_incumbent(result, model.narx, incumbent.gains, incumbent.rmse_deg,
                                 pw0_us=float(rho_min_us), pw_upper_us=float(pw_upper_us),

@@ -40,6 +40,7 @@ from nmes.narx import NarxMlp
 from nmes.tuning import (
     INCUMBENT_SOURCE,
     Candidate,
+    GainBox,
     TuningResult,
     simulated_candidates,
 )
@@ -131,10 +132,16 @@ def models_agree(candidate: Candidate, fallback: Candidate, *,
     return predicted_gain(candidate.member_rmse_deg, fallback.member_rmse_deg) > z
 
 
-def probe_gains(result: TuningResult, n: int) -> np.ndarray:
+def probe_gains(box: GainBox, seed: int, n: int = PROBE_SETS) -> np.ndarray:
     """``n`` gain sets (n, 4) drawn uniformly in the tuning's box, seeded by its seed."""
-    rng = np.random.default_rng(np.random.SeedSequence([int(result.seed), 29]))
-    return result.box.sample(rng, n)
+    return box.sample(np.random.default_rng(np.random.SeedSequence([int(seed), 29])), n)
+
+
+def extra_gains(box: GainBox, seed: int, n: int = PROBE_SETS) -> np.ndarray:
+    """What :func:`recommend` simulates beside the tuner's candidates when the patient has no
+    best run so far: :data:`FALLBACK_GAINS`, then :func:`probe_gains`; passed to
+    :func:`nmes.tuning.tune_iga` (``extra_gains``), they share its reference pass."""
+    return np.vstack([FALLBACK_GAINS, probe_gains(box, seed, n)])
 
 
 def _model_pick(candidates: list[Candidate], fallback: Candidate, probes: list[Candidate], *,
@@ -197,11 +204,15 @@ def recommend(result: TuningResult, model: NarxMlp | Sequence[NarxMlp], *, pw0_u
         fallback = candidates[i_fb]
         i_pick = next((i for i, c in enumerate(candidates) if not c.source), i_fb)
     else:
-        # the fallback and the probe sets in one pass of the reference path
-        probe = probe_gains(result, probes)
-        sims = simulated_candidates(result, model, np.vstack([FALLBACK_GAINS, probe]),
-                                    pw0_us=pw0_us, pw_upper_us=pw_upper_us,
-                                    duration_s=duration_s, source=PROBE_SOURCE)
+        # the fallback and the probe sets: simulated in the tuner's reference pass when it
+        # was asked to (extra_gains), else here, in one pass
+        wanted = extra_gains(result.box, result.seed, probes)
+        done = np.asarray([c.gains.as_tuple() for c in result.extra]).reshape(-1, 4)
+        sims = ([replace(c, source=PROBE_SOURCE) for c in result.extra]
+                if done.shape == wanted.shape and np.allclose(done, wanted, rtol=0, atol=1e-12)
+                else simulated_candidates(result, model, wanted, pw0_us=pw0_us,
+                                          pw_upper_us=pw_upper_us, duration_s=duration_s,
+                                          source=PROBE_SOURCE))
         fallback = replace(sims[0], source=FALLBACK_SOURCE)
         candidates.append(fallback)
         i_fb = len(candidates) - 1
@@ -237,7 +248,7 @@ def recommend(result: TuningResult, model: NarxMlp | Sequence[NarxMlp], *, pw0_u
                       f"set known to be safe")
     rec = Recommendation(index, kind, reason, _finite(candidates[index].rmse_deg), agree, tracks)
     return replace(result, candidates=candidates, reference_evaluations=evaluations,
-                   settings={**result.settings, "recommendation": rec.to_dict()})
+                   settings={**result.settings, "recommendation": rec.to_dict()}, extra=[])
 
 
 def recommended(result: TuningResult) -> Candidate:

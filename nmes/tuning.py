@@ -32,7 +32,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -587,6 +587,9 @@ class TuningResult:
     ``reference_evaluations`` the re-simulations on the reference path.
     ``fast_cost_max_rel_diff`` is the largest relative difference between the fast-path and the
     reference-path cost over the candidates (a check of the fast path, see nmes.simulation).
+    ``extra`` are gain sets the caller asked to have simulated in the candidates' reference
+    pass (:func:`tune_iga`'s ``extra_gains``: the recommendation's fallback and probe sets),
+    in the given order; not candidates, not ranked.
     """
 
     optimizer: str
@@ -602,6 +605,7 @@ class TuningResult:
     box: GainBox = DEFAULT_BOX
     settings: dict[str, Any] = field(default_factory=dict)
     fast_cost_max_rel_diff: float = 0.0
+    extra: list[Candidate] = field(default_factory=list, repr=False)
 
     @property
     def best(self) -> Candidate:
@@ -845,6 +849,7 @@ def tune_iga(
     seed: int = 0, progress: ProgressCallback | None = None, box: GainBox = DEFAULT_BOX,
     ts_s: float = DEFAULT_TS_S, tau_s: float = DEFAULT_TAU_S, duration_s: float | None = None,
     pw_variation_weight: float = PW_VARIATION_WEIGHT_DEG, uncertainty_k: float = UNCERTAINTY_K,
+    extra_gains: npt.ArrayLike | None = None,
 ) -> TuningResult:
     """Tune the RISE gains of ``model`` for one reference with the IGA.
 
@@ -865,6 +870,8 @@ def tune_iga(
     pw_variation_weight : weight of the PW-variation term of the cost (:func:`tuning_cost`);
         0 gives SPEC 5's J alone.
     uncertainty_k : k of the ensemble's cost mean + k x std (no effect for one model).
+    extra_gains : (B, 4) gain sets to simulate in the candidates' reference pass, returned
+        in :attr:`TuningResult.extra` (the recommendation's fallback and probe sets).
 
     Returns
     -------
@@ -881,7 +888,7 @@ def tune_iga(
             "population": settings.population, "mutation_rate": settings.mutation_rate,
             "generations": settings.generations, "restarts": settings.restarts,
             "complete_generations": settings.cga_generations}
-    return _finalise("iga", objective, genes, costs, seed, box, meta, start)
+    return _finalise("iga", objective, genes, costs, seed, box, meta, start, extra_gains)
 
 
 def _candidates(sim: EnsembleSimulation, genes: FloatArray,
@@ -908,11 +915,20 @@ def _candidates(sim: EnsembleSimulation, genes: FloatArray,
 
 
 def _finalise(optimizer: str, objective: Objective, genes: FloatArray, fast_costs: FloatArray,
-              seed: int, box: GainBox, settings: dict[str, Any], start: float) -> TuningResult:
-    """Re-simulate the finalists on the reference path and rank them by that cost."""
-    sim = objective.resimulate(genes)
+              seed: int, box: GainBox, settings: dict[str, Any], start: float,
+              extra_gains: npt.ArrayLike | None = None) -> TuningResult:
+    """Re-simulate the finalists (and ``extra_gains``, in the same pass: the reference path's
+    cost is per tick, hardly per gain set) on the reference path and rank them by that cost."""
+    extra = (np.empty((0, 4)) if extra_gains is None
+             else np.atleast_2d(np.asarray(extra_gains, dtype=np.float64)))
+    n = genes.shape[0]
+    sim_all = objective.resimulate(np.vstack([genes, extra]) if extra.size else genes)
+    objective.reference_evaluations -= extra.shape[0]  # counted by whoever uses them
+    sim = _rows(sim_all, slice(0, n))
     unranked = _candidates(sim, genes, fast_costs)
     candidates = [unranked[i] for i in np.argsort(sim.cost, kind="stable")]
+    extras = (_candidates(_rows(sim_all, slice(n, None)), extra,
+                          np.full(extra.shape[0], np.nan)) if extra.size else [])
     settings = {**settings, "pw_variation_weight": objective.pw_variation_weight,
                 "members": len(objective.models), "uncertainty_k": objective.uncertainty_k}
     rel = np.abs(fast_costs - sim.cost) / np.maximum(np.abs(sim.cost), 1e-12)
@@ -921,8 +937,22 @@ def _finalise(optimizer: str, objective: Objective, genes: FloatArray, fast_cost
         seed=seed, candidates=candidates, evaluations=objective.evaluations,
         reference_evaluations=objective.reference_evaluations,
         elapsed_s=time.perf_counter() - start, t_s=sim.t_s, ref_deg=sim.ref_deg, box=box,
-        settings=settings, fast_cost_max_rel_diff=float(np.max(rel)),
+        settings=settings, fast_cost_max_rel_diff=float(np.max(rel)), extra=extras,
     )
+
+
+def _rows(sim: EnsembleSimulation, rows: slice) -> EnsembleSimulation:
+    """The simulation of some rows (gain sets) of ``sim``."""
+    results = [replace(r, angle_deg=r.angle_deg[rows], pw_us=r.pw_us[rows],
+                       gains=r.gains[rows]) for r in sim.results]
+    costs = [TuningCost(cost=c.cost[rows], breakdown=_breakdown_rows(c.breakdown, rows),
+                        pw_variation_per_s=c.pw_variation_per_s[rows]) for c in sim.costs]
+    return EnsembleSimulation(results, costs, sim.uncertainty_k)
+
+
+def _breakdown_rows(b: CostBreakdown, rows: slice) -> CostBreakdown:
+    return replace(b, **{f.name: getattr(b, f.name)[rows] for f in fields(b)
+                         if isinstance(getattr(b, f.name), np.ndarray)})
 
 
 INCUMBENT_SOURCE = "incumbent"
