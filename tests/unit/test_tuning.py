@@ -402,9 +402,13 @@ def test_cli_prints_ranked_gains(tmp_path: Path, model: NarxMlp,
                  "--rho-min", "120", "--pw-upper", "300", "--seed", "3"])
     assert code == 0
     out = json.loads(capsys.readouterr().out)
-    costs = [c["cost"] for c in out["candidates"]]
+    costs = [c["cost"] for c in out["candidates"] if "source" not in c]  # the tuner's own
     assert len(costs) == 6 and costs == sorted(costs)
     assert out["condition"] == "sci" and out["evaluations"] == 32
+    # the pipeline's recommendation, with its fallback among the candidates (nmes.recommend)
+    rec = out["settings"]["recommendation"]
+    assert [c.get("source") for c in out["candidates"]].count("fallback") == 1
+    assert 0 <= rec["index"] < len(out["candidates"])
     # the CLI gives what the API gives for the same seed (the pipeline's box: the first
     # session's trust region, nmes.trust)
     api = tune_iga(model, "step", "sci", seed=3, box=tuning_box(), **PW)
