@@ -192,7 +192,7 @@ NO_RESPONSE = ModelTracking(None, None, None, None)
 """What :func:`model_tracking` says when no response is stored."""
 
 
-def model_tracking(t_s: npt.ArrayLike, ref_deg: npt.ArrayLike,
+def model_tracking(t_s: npt.ArrayLike | None, ref_deg: npt.ArrayLike | None,
                    angle_deg: npt.ArrayLike | None, reference: str) -> ModelTracking:
     """Whether a simulated response tracks the reference, judged as the clinic judges a run.
 
@@ -204,7 +204,7 @@ def model_tracking(t_s: npt.ArrayLike, ref_deg: npt.ArrayLike,
 
     Parameters
     ----------
-    t_s, ref_deg : the run's instants (s) and reference (deg).
+    t_s, ref_deg : the run's instants (s) and reference (deg); None: nothing to judge.
     angle_deg : the simulated knee angle (deg) on the same instants; None entries or NaN mean
         the model diverged (the response does not track). None, empty or of another length:
         nothing to judge (:data:`NO_RESPONSE`).
