@@ -63,11 +63,11 @@ agreed on the sign but spread by 2-3 deg; 1.0 stopped them and kept the picks th
 
 PROBE_SETS = 16
 """Gain sets drawn uniformly in the tuning's box and judged on the models beside the tuner's
-candidates (fast path, every member): the IGA ranks by its cost, whose PW-variation and
+candidates (every member, reference path): the IGA ranks by its cost, whose PW-variation and
 transient terms rank gain sets on the patient worse than the members' simulated RMSE does
 (docs/study.md, the ranking check), so the model's pick is chosen from a wider pool by that
-RMSE. 16, as measured on the design seeds (docs/tuning.md); simulated on the reference path
-in the fallback's pass."""
+RMSE. 16, as measured on the design seeds (docs/tuning.md); simulated with the fallback in
+the tuner's own reference pass (:func:`extra_gains`)."""
 
 PROBE_SOURCE = "probe"
 """``source`` of a probe set that became the model's pick (appended to the candidates)."""
