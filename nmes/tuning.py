@@ -32,7 +32,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -512,7 +512,10 @@ class Candidate:
     averaged over the ensemble's members. The uncertainty: ``cost_mean`` and ``cost_std`` over
     the members, ``spread_deg`` the members' mean disagreement on the response (the time mean
     of ``angle_spread_deg``, their standard deviation per tick); 0 for a single model.
-    ``angle_deg`` is the members' mean response.
+    ``angle_deg`` is the members' mean response; ``member_rmse_deg`` each member's simulated
+    RMSE (NaN where it diverged). ``source`` says where a candidate that the tuner did not
+    find comes from: "incumbent" (:func:`keep_incumbent`), "fallback"
+    (:func:`nmes.recommend.recommend`); empty for the tuner's own.
     """
 
     gains: RiseGains
@@ -529,6 +532,8 @@ class Candidate:
     spread_deg: float = 0.0
     angle_spread_deg: FloatArray = field(default_factory=lambda: np.empty(0), repr=False)
     members: int = 1
+    member_rmse_deg: tuple[float, ...] = ()
+    source: str = ""
 
     @property
     def uncertain(self) -> bool:
@@ -557,7 +562,10 @@ class Candidate:
             "cost_std": _finite_or_none(self.cost_std),
             "spread_deg": _finite_or_none(self.spread_deg),
             "uncertain": self.uncertain,
+            "member_rmse_deg": [_finite_or_none(v) for v in self.member_rmse_deg],
         }
+        if self.source:
+            d["source"] = self.source
         if trajectories:
             d["angle_deg"] = [_finite_or_none(v) for v in self.angle_deg.tolist()]
             d["pw_us"] = self.pw_us.tolist()
@@ -579,6 +587,9 @@ class TuningResult:
     ``reference_evaluations`` the re-simulations on the reference path.
     ``fast_cost_max_rel_diff`` is the largest relative difference between the fast-path and the
     reference-path cost over the candidates (a check of the fast path, see nmes.simulation).
+    ``extra`` are gain sets the caller asked to have simulated in the candidates' reference
+    pass (:func:`tune_iga`'s ``extra_gains``: the recommendation's fallback and probe sets),
+    in the given order; not candidates, not ranked.
     """
 
     optimizer: str
@@ -594,6 +605,7 @@ class TuningResult:
     box: GainBox = DEFAULT_BOX
     settings: dict[str, Any] = field(default_factory=dict)
     fast_cost_max_rel_diff: float = 0.0
+    extra: list[Candidate] = field(default_factory=list, repr=False)
 
     @property
     def best(self) -> Candidate:
@@ -837,6 +849,7 @@ def tune_iga(
     seed: int = 0, progress: ProgressCallback | None = None, box: GainBox = DEFAULT_BOX,
     ts_s: float = DEFAULT_TS_S, tau_s: float = DEFAULT_TAU_S, duration_s: float | None = None,
     pw_variation_weight: float = PW_VARIATION_WEIGHT_DEG, uncertainty_k: float = UNCERTAINTY_K,
+    extra_gains: npt.ArrayLike | None = None,
 ) -> TuningResult:
     """Tune the RISE gains of ``model`` for one reference with the IGA.
 
@@ -857,6 +870,8 @@ def tune_iga(
     pw_variation_weight : weight of the PW-variation term of the cost (:func:`tuning_cost`);
         0 gives SPEC 5's J alone.
     uncertainty_k : k of the ensemble's cost mean + k x std (no effect for one model).
+    extra_gains : (B, 4) gain sets to simulate in the candidates' reference pass, returned
+        in :attr:`TuningResult.extra` (the recommendation's fallback and probe sets).
 
     Returns
     -------
@@ -873,7 +888,7 @@ def tune_iga(
             "population": settings.population, "mutation_rate": settings.mutation_rate,
             "generations": settings.generations, "restarts": settings.restarts,
             "complete_generations": settings.cga_generations}
-    return _finalise("iga", objective, genes, costs, seed, box, meta, start)
+    return _finalise("iga", objective, genes, costs, seed, box, meta, start, extra_gains)
 
 
 def _candidates(sim: EnsembleSimulation, genes: FloatArray,
@@ -884,6 +899,7 @@ def _candidates(sim: EnsembleSimulation, genes: FloatArray,
     angle, spread = sim.angle_deg, sim.angle_spread_deg
     rmse, rmse_tr = sim.mean_of("rmse_deg"), sim.mean_of("transient_rmse_deg")
     tv = sim.mean_of("pw_variation_per_s")
+    member_rmse = sim._stack("rmse_deg")
     k = each.shape[0]
     return [
         Candidate(gains=RiseGains(*(float(v) for v in genes[i])), cost=float(cost[i]),
@@ -892,17 +908,27 @@ def _candidates(sim: EnsembleSimulation, genes: FloatArray,
                   pw_us=sim.pw_us[i], pw_variation_per_s=float(tv[i]),
                   cost_mean=float(np.mean(each[:, i])), cost_std=float(np.std(each[:, i])),
                   spread_deg=float(np.nanmean(spread[i])) if k > 1 else 0.0,
-                  angle_spread_deg=spread[i] if k > 1 else np.empty(0), members=k)
+                  angle_spread_deg=spread[i] if k > 1 else np.empty(0), members=k,
+                  member_rmse_deg=tuple(float(v) for v in member_rmse[:, i]))
         for i in range(genes.shape[0])
     ]
 
 
 def _finalise(optimizer: str, objective: Objective, genes: FloatArray, fast_costs: FloatArray,
-              seed: int, box: GainBox, settings: dict[str, Any], start: float) -> TuningResult:
-    """Re-simulate the finalists on the reference path and rank them by that cost."""
-    sim = objective.resimulate(genes)
+              seed: int, box: GainBox, settings: dict[str, Any], start: float,
+              extra_gains: npt.ArrayLike | None = None) -> TuningResult:
+    """Re-simulate the finalists (and ``extra_gains``, in the same pass: the reference path's
+    cost is per tick, hardly per gain set) on the reference path and rank them by that cost."""
+    extra = (np.empty((0, 4)) if extra_gains is None
+             else np.atleast_2d(np.asarray(extra_gains, dtype=np.float64)))
+    n = genes.shape[0]
+    sim_all = objective.resimulate(np.vstack([genes, extra]) if extra.size else genes)
+    objective.reference_evaluations -= extra.shape[0]  # counted by whoever uses them
+    sim = _rows(sim_all, slice(0, n))
     unranked = _candidates(sim, genes, fast_costs)
     candidates = [unranked[i] for i in np.argsort(sim.cost, kind="stable")]
+    extras = (_candidates(_rows(sim_all, slice(n, None)), extra,
+                          np.full(extra.shape[0], np.nan)) if extra.size else [])
     settings = {**settings, "pw_variation_weight": objective.pw_variation_weight,
                 "members": len(objective.models), "uncertainty_k": objective.uncertainty_k}
     rel = np.abs(fast_costs - sim.cost) / np.maximum(np.abs(sim.cost), 1e-12)
@@ -911,8 +937,52 @@ def _finalise(optimizer: str, objective: Objective, genes: FloatArray, fast_cost
         seed=seed, candidates=candidates, evaluations=objective.evaluations,
         reference_evaluations=objective.reference_evaluations,
         elapsed_s=time.perf_counter() - start, t_s=sim.t_s, ref_deg=sim.ref_deg, box=box,
-        settings=settings, fast_cost_max_rel_diff=float(np.max(rel)),
+        settings=settings, fast_cost_max_rel_diff=float(np.max(rel)), extra=extras,
     )
+
+
+def _rows(sim: EnsembleSimulation, rows: slice) -> EnsembleSimulation:
+    """The simulation of some rows (gain sets) of ``sim``."""
+    results = [replace(r, angle_deg=r.angle_deg[rows], pw_us=r.pw_us[rows],
+                       gains=r.gains[rows]) for r in sim.results]
+    costs = [TuningCost(cost=c.cost[rows], breakdown=_breakdown_rows(c.breakdown, rows),
+                        pw_variation_per_s=c.pw_variation_per_s[rows]) for c in sim.costs]
+    return EnsembleSimulation(results, costs, sim.uncertainty_k)
+
+
+def _breakdown_rows(b: CostBreakdown, rows: slice) -> CostBreakdown:
+    return replace(b, **{f.name: getattr(b, f.name)[rows] for f in fields(b)
+                         if isinstance(getattr(b, f.name), np.ndarray)})
+
+
+INCUMBENT_SOURCE = "incumbent"
+"""``source`` of the candidate that is the patient's best safe run (:func:`keep_incumbent`)."""
+
+
+def simulated_candidates(result: TuningResult, model: NarxMlp | Sequence[NarxMlp],
+                         gains: npt.ArrayLike, *, pw0_us: float, pw_upper_us: float,
+                         duration_s: float | None = None, source: str = "") -> list[Candidate]:
+    """Gain sets (B, 4) the tuner did not find, as candidates of ``result``: simulated in one
+    pass on the models' reference path with the tuning's own cost settings (box, PW-variation
+    weight, k), so their costs, RMSE and spread compare with the tuner's candidates;
+    ``source`` marks them. One pass costs about as much for B gain sets as for one."""
+    genes = np.atleast_2d(np.asarray(gains, dtype=np.float64))
+    sim = simulate_gains(model, genes, result.reference, result.condition, pw0_us=pw0_us,
+                         pw_upper_us=pw_upper_us, duration_s=duration_s, box=result.box,
+                         pw_variation_weight=float(result.settings.get(
+                             "pw_variation_weight", PW_VARIATION_WEIGHT_DEG)),
+                         uncertainty_k=float(result.settings.get(
+                             "uncertainty_k", UNCERTAINTY_K)))
+    return [replace(c, source=source) for c in _candidates(sim, genes, sim.cost)]
+
+
+def simulated_candidate(result: TuningResult, model: NarxMlp | Sequence[NarxMlp],
+                        gains: Sequence[float], *, pw0_us: float, pw_upper_us: float,
+                        duration_s: float | None = None, source: str = "") -> Candidate:
+    """One gain set as a candidate of ``result`` (:func:`simulated_candidates`)."""
+    return simulated_candidates(result, model, [gains], pw0_us=pw0_us,
+                                pw_upper_us=pw_upper_us, duration_s=duration_s,
+                                source=source)[0]
 
 
 def keep_incumbent(result: TuningResult, model: NarxMlp | Sequence[NarxMlp],
@@ -933,14 +1003,8 @@ def keep_incumbent(result: TuningResult, model: NarxMlp | Sequence[NarxMlp],
     compared and which won.
     """
     genes = np.asarray([incumbent_gains], dtype=np.float64)
-    # what the tuner says of the incumbent, with the tuning's own cost settings
-    sim = simulate_gains(model, genes, result.reference, result.condition, pw0_us=pw0_us,
-                         pw_upper_us=pw_upper_us, duration_s=duration_s, box=result.box,
-                         pw_variation_weight=float(result.settings.get(
-                             "pw_variation_weight", PW_VARIATION_WEIGHT_DEG)),
-                         uncertainty_k=float(result.settings.get(
-                             "uncertainty_k", UNCERTAINTY_K)))
-    inc = _candidates(sim, genes, sim.cost)[0]
+    inc = simulated_candidate(result, model, genes[0], pw0_us=pw0_us, pw_upper_us=pw_upper_us,
+                              duration_s=duration_s, source=INCUMBENT_SOURCE)
     best = result.best
     margin_deg = abs(inc.rmse_deg - float(recorded_rmse_deg))
     others = [c for c in result.candidates if is_separate(c.gains.as_tuple(), genes)]

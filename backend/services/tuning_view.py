@@ -1,9 +1,11 @@
 """The tuning page's read model: candidates the clinician can believe, and the model's health.
 
 - **Tracks on the model** is judged on each candidate's stored simulated response, the way the
-  clinic judges a real run (SPEC 6): after the reference's transient (``TRANSIENT_S``), the
-  simulated knee is within the 5 deg band at least :data:`IN_BAND_FRACTION` of the time, and
-  its TEC covers the whole run (tracking is never lost for 5 s). "Came within 5 deg once" (the
+  clinic judges a real run (SPEC 6; :func:`nmes.metrics.model_tracking`, the one home of the
+  rule, which the session pipeline's recommendation uses too): after the reference's
+  transient (``TRANSIENT_S``), the simulated knee is within the 5 deg band at least
+  :data:`IN_BAND_FRACTION` of the time, and its TEC covers the whole run (tracking is never
+  lost for 5 s). "Came within 5 deg once" (the
   tuner's own ``tracks`` flag) is not enough: a flat 22 deg answer to the 10-40 deg sine
   touches the band twice per period.
 - Non-tracking candidates show "does not track" instead of the tuner's penalised cost (a cost
@@ -25,19 +27,16 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-import numpy as np
-
 from backend.models import ModelVersion, TuningRecord
 from backend.services.modeling import PROPOSAL_SOURCE
 from nmes import paper
 from nmes.bayes import SafetySettings
-from nmes.metrics import TRACKING_BAND_DEG, tec_s
+from nmes.metrics import IN_BAND_FRACTION  # noqa: F401 (the pages read it here)
+from nmes.metrics import model_tracking as model_tracking_of
 from nmes.paper import EMPIRICAL_GAINS, GAIN_NAMES
-from nmes.references import TRANSIENT_S
 from nmes.simulation import NON_TRACKING_COST
 from nmes.tuning import is_separate
 
-IN_BAND_FRACTION = 0.8
 MAX_SHOWN = 5
 SAFETY = SafetySettings()
 
@@ -50,25 +49,9 @@ def model_tracking(candidate: dict[str, Any], settings: dict[str, Any],
     ``model_tec_s`` and ``model_rmse_deg`` (after the transient).
     """
     resp = candidate.get("response") or {}
-    angle, t, ref = resp.get("angle_deg"), settings.get("t_s"), settings.get("ref_deg")
-    if not angle or not t or not ref or len(angle) != len(t) or len(ref) != len(t):
-        return {"tracks": None, "in_band_fraction": None, "model_tec_s": None,
-                "model_rmse_deg": None}
-    t_a = np.asarray(t, dtype=float)
-    a = np.asarray([np.nan if v is None else v for v in angle], dtype=float)
-    r = np.asarray(ref, dtype=float)
-    if not np.isfinite(a).all():  # the model diverged
-        return {"tracks": False, "in_band_fraction": 0.0, "model_tec_s": None,
-                "model_rmse_deg": None}
-    after = t_a >= t_a[0] + TRANSIENT_S.get(reference, 0.0)
-    err = np.abs(r[after] - a[after])
-    in_band = float(np.mean(err <= TRACKING_BAND_DEG)) if err.size else 0.0
-    tec = tec_s(t_a, r, a)
-    run_s = float(t_a[-1] - t_a[0])
-    whole = tec is not None and tec >= run_s - 1e-6
-    return {"tracks": bool(whole and in_band >= IN_BAND_FRACTION),
-            "in_band_fraction": in_band, "model_tec_s": tec,
-            "model_rmse_deg": float(np.sqrt(np.mean(err ** 2))) if err.size else None}
+    # the one judgement of "tracks on the model" (nmes.metrics.model_tracking)
+    return model_tracking_of(settings.get("t_s"), settings.get("ref_deg"),
+                             resp.get("angle_deg"), reference).to_dict()
 
 
 def _as_genes(gains: dict[str, float]) -> list[float]:
@@ -152,8 +135,8 @@ def recommendation(tr: TuningRecord, *, session_number: int,
     The order of authority: the clinician's own choice; the science core's recommendation
     (``settings["recommendation"]``, :mod:`nmes.pipeline`), or the Bayesian layer's default;
     else the ranking's first (the incumbent when the tuner kept it). A pick that is one of the
-    paper's empirical sets says so; one equal to today's empirical set (the session's
-    comparison would then compare a set with itself) gives way to the best distinct candidate.
+    paper's empirical sets says so, and says when it is today's empirical set (the science
+    core's fallback in a first session whose models do not vouch for their pick).
 
     Returns ``index``, ``kind`` (chosen | model | incumbent | fallback | proposal),
     ``reason``, ``empirical_set`` (1-5 or None), ``gains``, ``tuned_for`` ({pw0_us,
@@ -179,15 +162,12 @@ def recommendation(tr: TuningRecord, *, session_number: int,
         kind = "incumbent" if kept else "model"
         reason = _first_reason(tr, inc, kept)
     today_set = empirical_set_of(paper.gains_dict(paper.empirical_gains(session_number)))
-    if kind != "chosen" and _set_of(tr, index) == today_set:
-        other = _best_distinct(tr, today_set)
-        if other is not None:
-            index, kind = other, "model"
-            reason = (f"the best candidate other than empirical set {today_set}: that set is "
-                      "today's empirical run, and the session compares tuned gains with it")
     gains = (tr.candidates[index].get("gains") if 0 <= index < n else None) or {}
     es = empirical_set_of(gains)
-    if es is not None and kind != "chosen":
+    if es is not None and es == today_set:
+        reason += (f" (these are the paper's empirical set {es}, today's empirical set: the "
+                   "session's tuned and empirical runs compare the same gains)")
+    elif es is not None:
         reason += f" (these are the paper's empirical set {es})"
     pw0, upper = settings.get("pw0_us"), settings.get("pw_upper_us")
     tuned_for = ({"pw0_us": float(pw0), "pw_upper_us": float(upper)}
@@ -212,21 +192,6 @@ def _first_reason(tr: TuningRecord, inc: dict[str, Any] | None, kept: bool) -> s
     rmse = track["model_rmse_deg"]
     return ("tuned gains: the models' best" + (f", predicted {rmse:.1f} deg after the transient"
                                              if rmse is not None else ""))
-
-
-def _set_of(tr: TuningRecord, index: int) -> int | None:
-    if not 0 <= index < len(tr.candidates):
-        return None
-    return empirical_set_of(tr.candidates[index].get("gains") or {})
-
-
-def _best_distinct(tr: TuningRecord, empirical_set: int | None) -> int | None:
-    for i, c in enumerate(tr.candidates):
-        if c.get("source") == PROPOSAL_SOURCE:
-            continue
-        if empirical_set_of(c.get("gains") or {}) != empirical_set:
-            return i
-    return None
 
 
 def proposal_view(tr: TuningRecord, picked: int) -> dict[str, Any] | None:
