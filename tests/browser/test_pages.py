@@ -13,6 +13,7 @@ from sqlalchemy.orm import Session
 from backend.models import Job, Run, TherapySession
 from backend.services import modeling, runs, sessions
 from backend.services.pages import rho_hints, suggest_rho
+from nmes import paper
 from tests.api.world import World
 
 
@@ -601,3 +602,30 @@ def test_a_clinic_sets_its_time_zone_and_its_pages_show_times_in_it(world: World
     assert local.strftime("%Y-%m-%d %H:%M:%S ") + local.tzname() in page
     assert "When (Europe/Zurich)" in page
     assert local.utcoffset() != dt.timedelta(0)  # the check means something
+
+
+def test_the_page_and_the_api_preselect_the_science_cores_recommendation(
+        world: World, db: Session) -> None:
+    """settings.recommendation (nmes.recommend, the study's rule) decides the preselection;
+    a recommended empirical set says so, also when it is today's (a first session's fallback)."""
+    s = _tuning_session(world, db)
+    tuned = {"alpha1": 2.0, "alpha2": 3.0, "ks": 25.0, "beta": 4.0}
+    set1 = paper.gains_dict(paper.EMPIRICAL_GAINS[0])
+    tr = modeling.create_tuning_result(db, session=s, reference="sine", candidates=[
+        {"gains": tuned, "cost": 3.0, "rmse_deg": 3.0, "tracks": True},
+        {"gains": set1, "cost": 4.0, "rmse_deg": 4.0, "tracks": True, "source": "fallback"}],
+        settings={"recommendation": {"index": 1, "kind": "fallback",
+                                     "reason": "the paper's empirical set 1: the models disagree"},
+                  "pw0_us": 190.0, "pw_upper_us": 400.0})
+    db.commit()
+    page = world.client("clinician").get(f"/sessions/{s.id}/tuning").text
+    assert _checked(page, tr.id) == ["1"]
+    rec = re.search(r'id="recommendation-sine" data-kind="(\w+)" data-index="(\d+)"', page)
+    assert rec and rec.groups() == ("fallback", "1")
+    assert "Safe fallback" in page and "today&#39;s empirical set" in page
+    assert re.search(r'id="tuned-for-sine">; tuned for PW0 \(rho_min\) 190 µs and a PW bound '
+                     r"of 400 µs \(today(&#39;|')s\)", page), page.split("tuned-for-sine")[1][:200]
+    api = world.client("clinician").get(f"/api/v1/tuning-results/{tr.id}").json()
+    assert api["recommendation"]["index"] == 1 and api["recommendation"]["kind"] == "fallback"
+    assert api["recommendation"]["empirical_set"] == 1 and not api["recommendation"]["stale"]
+    assert api["recommendation"]["tuned_for"] == {"pw0_us": 190.0, "pw_upper_us": 400.0}
