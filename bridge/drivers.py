@@ -3,8 +3,9 @@
 The runner talks only to the three protocols below, through :class:`Device`. A hardware
 adapter (for example a Hasomed RehaStim on ``pysciencemode``) implements them and is handed
 to the runner in a :class:`Device`; nothing in the runner or the safety layer changes (see
-``docs/bridge.md``). :class:`SimulatedDevice` implements all three on a
-:class:`~nmes.plant.VirtualKnee` whose time follows the runner's clock.
+``docs/bridge.md``). :class:`SimulatedDevice` implements all three on a virtual knee (a
+:class:`~nmes.plant.VirtualKnee` or any :class:`~nmes.plant.Plant`) whose time follows the
+runner's clock.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 from bridge.clock import Clock
-from nmes.plant import VirtualKnee
+from nmes.plant import Plant, VirtualKnee
 
 log = logging.getLogger(__name__)
 
@@ -111,6 +112,12 @@ class LatchingStopButton:
         return self._pressed
 
 
+def _current_ma(knee: Plant, default: float = math.nan) -> float:
+    """The pulse current the knee says it receives (``params.current_ma``), else ``default``."""
+    params = getattr(knee, "params", None)
+    return float(getattr(params, "current_ma", default))
+
+
 class SimulatedDevice:
     """Stimulator and goniometer on a virtual knee that lives on the runner's clock.
 
@@ -120,18 +127,25 @@ class SimulatedDevice:
 
     Parameters
     ----------
-    knee : the virtual patient.
+    knee : the virtual patient (any :class:`~nmes.plant.Plant`; a plant without
+        ``params.current_ma`` reports NaN as its current until one is set).
     clock : the runner's clock.
     resting_angle_deg : raw reading of the leg at rest (the runner subtracts the plan's).
     record_commands : keep every PW command as (clock time, pw_us) in :attr:`commands`.
+    rest_scale : an idle gap between runs of ``dt`` s rests the knee ``rest_scale * dt`` s
+        (1: the wall clock's rest; ``nmes bench clinic`` shortens the clinic's rest and lets
+        the knee recover as much as the protocol's rest would).
     """
 
-    def __init__(self, knee: VirtualKnee, clock: Clock, *, resting_angle_deg: float = 0.0,
-                 record_commands: bool = False) -> None:
+    def __init__(self, knee: Plant, clock: Clock, *, resting_angle_deg: float = 0.0,
+                 record_commands: bool = False, rest_scale: float = 1.0) -> None:
+        if not (math.isfinite(rest_scale) and rest_scale > 0):
+            raise ValueError(f"rest_scale must be a finite number > 0, got {rest_scale!r}")
         self.knee = knee
         self.clock = clock
         self.resting_angle_deg = float(resting_angle_deg)
-        self.current_ma = knee.params.current_ma
+        self.rest_scale = float(rest_scale)
+        self.current_ma = _current_ma(knee)
         self.frequency_hz = 25.0
         self.stop_count = 0
         self.commands: list[tuple[float, float]] | None = [] if record_commands else None
@@ -154,7 +168,7 @@ class SimulatedDevice:
             return
         self._synced_s = now
         if dt > REST_FAST_FORWARD_S and self.knee.pw_us == 0.0:
-            self.knee.rest(dt)
+            self.knee.rest(dt * self.rest_scale)
         else:
             self.knee.advance(dt)
 
@@ -169,7 +183,7 @@ class SimulatedDevice:
         """Set the current of the virtual knee (recruitment follows PW * current)."""
         self._sync()
         self.knee.set_current_ma(current_ma)
-        self.current_ma = self.knee.params.current_ma
+        self.current_ma = _current_ma(self.knee, default=current_ma)
 
     def set_frequency_hz(self, frequency_hz: float) -> None:
         """Record the frequency (the virtual knee models 25 Hz stimulation)."""

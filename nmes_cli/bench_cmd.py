@@ -12,6 +12,8 @@ import importlib
 import json
 from typing import Any
 
+from nmes_cli.bench_clinic import OPTIONS as CLINIC_OPTIONS
+
 DEFAULT_TARGET = "tuning"
 TARGETS: dict[str, str] = {
     # name: "module:function"
@@ -24,6 +26,11 @@ TARGETS: dict[str, str] = {
     "api-put": "nmes_cli.bench_put:run",
     "ui-history": "nmes_cli.bench_ui:run",
     "identification": "nmes_cli.identify_cmd:bench",
+    "clinic": "nmes_cli.bench_clinic:run",
+}
+TABLES: dict[str, str] = {
+    # targets that print their own readable table ("module:function(result) -> str")
+    "clinic": "nmes_cli.bench_clinic:table",
 }
 TARGET_HELP: dict[str, str] = {
     "core": "the science core's kernels",
@@ -37,8 +44,11 @@ TARGET_HELP: dict[str, str] = {
                "Redis); with --baseline-tree PATH another checkout beside this one",
     "ui-history": "the history pages",
     "identification": "training times of both configurations",
+    "clinic": "the study's figure through the clinic: an unseen virtual patient driven over "
+              "HTTP as the wizard does it, two sessions, real time (docs/study.md)",
 }
 TARGET_OPTIONS: dict[str, list[tuple[str, dict[str, Any]]]] = {
+    "clinic": CLINIC_OPTIONS,
     # options of one target only (the common ones are on every target)
     "bayes": [
         ("--platform", {"action": "store_true",
@@ -114,6 +124,9 @@ def run(args: argparse.Namespace) -> int:
     result: dict[str, Any] = getattr(importlib.import_module(module_name), func_name)(args)
     if args.json:
         print(json.dumps(result))
+    elif args.target in TABLES:
+        module_name, func_name = TABLES[args.target].split(":")
+        print(getattr(importlib.import_module(module_name), func_name)(result))
     else:
         for key, value in result.items():
             print(f"{key:32s} {value}")
