@@ -49,6 +49,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 from nmes import paper
@@ -110,9 +111,11 @@ OPTIONS: list[tuple[str, dict[str, Any]]] = [
     ("--max-pw-hold-ms", {"type": float, "default": DEFAULT_MAX_PW_HOLD_MS,
                           "help": "the bridge's --max-pw-hold-ms (default "
                                   f"{DEFAULT_MAX_PW_HOLD_MS:g}, the flow tests' value)"}),
-    ("--study", {"choices": ["quick", "none"], "default": "quick",
-                 "help": "after the pass, nmes study --quick --sessions N on the same plant "
-                         "factory for the figure beside (default quick)"}),
+    ("--study", {"choices": ["both", "individual", "quick", "none"], "default": "both",
+                 "help": "the study's figure beside, after the pass: individual: the study's "
+                         "pipeline (nmes.study.simulate_subject) on this very individual; "
+                         "quick: nmes study --quick --sessions N on the same plant factory "
+                         "(the cohort's individuals); default both"}),
     ("--study-seed", {"type": int, "default": 0, "help": "nmes study --seed (default 0)"}),
     ("--timeout-s", {"type": float, "default": 900.0,
                      "help": "the longest wait for one job or the tuning results (default 900)"}),
@@ -248,6 +251,10 @@ def _die_with_parent() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
+def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
+    raise KeyboardInterrupt
+
+
 def _nmes(*args: str) -> list[str]:
     return [sys.executable, "-m", "nmes_cli.main", *args]
 
@@ -260,6 +267,8 @@ class ClinicStack:
     tmp: Path
     port: int
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+    pids: list[int] = field(default_factory=list)
+    """Every process started (a test checks that none is left)."""
     ids: dict[str, int] = field(default_factory=dict)
     device_token: str = ""
     secret: str = field(default_factory=lambda: secrets.token_urlsafe(32))
@@ -310,6 +319,7 @@ class ClinicStack:
             self.procs[name] = subprocess.Popen(
                 argv, cwd=self.tmp, env=self.env(), stdin=subprocess.DEVNULL, stdout=log,
                 stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent)
+        self.pids.append(self.procs[name].pid)
 
     def log(self, name: str, n_chars: int = 2500) -> str:
         """The end of a process's log."""
@@ -670,6 +680,33 @@ def run_study(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
             "all": study_figure(doc), "same_condition": study_figure(doc, args.condition)}
 
 
+def study_individual(args: argparse.Namespace) -> dict[str, Any]:
+    """The study's pipeline on the pass's own individual: ``nmes.study.simulate_subject`` of
+    ``--sessions`` sessions of ``--plant`` (condition, seed), as ``nmes study`` runs each subject
+    (its protocol's rests, its days between sessions), without the current-only comparison and
+    the ranking check (neither changes the runs); the same figure."""
+    from nmes.study import SessionOptions, session_summary
+    from nmes.study.cohort import SubjectSpec, days_between_sessions
+    from nmes.study.session import simulate_subject
+
+    started = time.monotonic()
+    spec = SubjectSpec(f"U{args.seed}", args.condition, args.sessions, args.seed)
+    outcomes = simulate_subject(spec, options=SessionOptions(compare_current_only=False,
+                                                             ranking_sets=0),
+                                plant=args.plant)
+    doc = {"sessions": [session_summary(o) for o in outcomes]}
+    fig = study_figure(doc)
+    fig["by_session"] = [{ref: {g: (s["runs"][ref].get(g) or {}).get("rmse_deg")
+                                for g in ("empirical", "tuned")}
+                          for ref in REFERENCES if ref in s["runs"]}
+                         | {"pw_upper_us": s["pw_upper_us"], "rho_min_us": s["rho_min_us"],
+                            "rho_max_us": s["rho_max_us"]} for s in doc["sessions"]]
+    return {"what": f"nmes.study.simulate_subject({spec.name}: {args.plant} {args.condition} "
+                    f"individual {args.seed}, {args.sessions} sessions)",
+            "days_between_sessions": days_between_sessions(args.seed, args.sessions),
+            "elapsed_s": round(time.monotonic() - started, 1), "figure": fig}
+
+
 def _fmt(value: Any, digits: int = 2) -> str:
     return "NC" if value is None else f"{float(value):.{digits}f}"
 
@@ -709,7 +746,16 @@ def table(result: dict[str, Any]) -> str:
               f"{100 * result['timing']['worst_fraction']:.2f} %",
               f"server's rest: {result['rest_409']} plans refused 409, "
               f"{result['rest_waited_s']:.0f} s waited"]
-    st = result.get("study")
+    ind = (result.get("study") or {}).get("individual")
+    if ind:
+        f_ind = ind["figure"]
+        lines += [f"study's pipeline on the same individual: {ind['what']}, days "
+                  f"{ind['days_between_sessions']} ({ind['elapsed_s']:.0f} s): mean tuned / "
+                  f"empirical {_fmt(f_ind['mean_ratio'])} over {f_ind['ratios']} (sine "
+                  f"{_fmt(f_ind['by_reference']['sine']['mean_ratio'])}, step "
+                  f"{_fmt(f_ind['by_reference']['step']['mean_ratio'])}; one empirical set "
+                  "per session)"]
+    st = (result.get("study") or {}).get("quick")
     if st:
         lines += [f"study beside: {st['command']} ({st['elapsed_s']:.0f} s; individuals "
                   + ", ".join(f"{s['name']} {s['condition']} {s['seed']}"
@@ -718,17 +764,37 @@ def table(result: dict[str, Any]) -> str:
                   f"  all subjects: mean tuned / empirical {_fmt(st['all']['mean_ratio'])} over "
                   f"{st['all']['ratios']}; {result['condition']} only: "
                   f"{_fmt(st['same_condition']['mean_ratio'])} over "
-                  f"{st['same_condition']['ratios']}",
-                  f"  clinic - study ({result['condition']}): {_fmt(result.get('minus_study'))}"]
+                  f"{st['same_condition']['ratios']}"]
+    if result.get("minus_study") is not None:
+        lines.append(f"clinic - study ({result['minus_study_what']}): "
+                     f"{result['minus_study']:+.2f}")
     lines.append(f"total {result['elapsed_s']:.0f} s")
     return "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    """``nmes bench clinic``: one pass of ``--sessions`` sessions; the figure and the table."""
+    """``nmes bench clinic``: one pass of ``--sessions`` sessions; the figure (the readable
+    table is :func:`table`'s). A bad option or a pass that cannot go on exits with the reason
+    (SystemExit), after every process is stopped."""
+    try:
+        check_options(args)
+    except ValueError as exc:
+        raise SystemExit(f"nmes bench clinic: {exc}") from None
+    # SIGTERM (and SIGINT, which a shell's background job ignores) end the pass through its
+    # finally: every process stopped, the temporary directory removed
+    old = {sig: signal.signal(sig, _raise_interrupt) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        return _run(args)
+    except BenchError as exc:
+        raise SystemExit(f"nmes bench clinic: {exc}") from None
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+
+def _run(args: argparse.Namespace) -> dict[str, Any]:
     from nmes_cli.demo_cmd import free_port
 
-    check_options(args)
     started = time.monotonic()
     tmp = Path(tempfile.mkdtemp(prefix="nmes-bench-clinic-"))
     scale = plant_rest_scale(args.rest_s, args.wall_clock_recovery)
@@ -738,6 +804,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     sessions: list[dict[str, Any]] = []
     p: Pass | None = None
     try:
+        log(f"the clinic pass in {tmp}")
         stack.seed()
         stack.start_server()
         stack.start_worker()
@@ -760,8 +827,20 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if p is not None:
             p.api.close()
         stack.stop()
+        if not args.keep_dir and sys.exc_info()[0] is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
     pass_s = time.monotonic() - started
-    study = run_study(args, tmp) if args.study != "none" else None
+    study: dict[str, Any] = {}
+    for name, compute in (("individual", lambda: study_individual(args)),
+                          ("quick", lambda: run_study(args, tmp))):
+        if args.study not in ("both", name):
+            continue
+        log(f"the study beside: {name}")
+        try:  # the pass's figure is kept whatever happens to the one beside
+            study[name] = compute()
+        except Exception as exc:
+            study[f"{name}_error"] = f"{type(exc).__name__}: {exc}"
+            log(f"the study beside ({name}) failed: {study[f'{name}_error']}")
     if args.keep_dir:
         log(f"kept {tmp}")
     else:
@@ -793,11 +872,19 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                    "worst_fraction": max((t["missed_deadlines"] / t["ticks"] for t in timing
                                           if t["ticks"]), default=0.0)},
         "rest_409": p.rest_409, "rest_waited_s": round(p.rest_waited_s, 1),
-        "pass_s": round(pass_s, 1), "study": study,
+        "pass_s": round(pass_s, 1), "study": study or None,
+        "tmp_dir": str(tmp), "kept": bool(args.keep_dir), "pids": stack.pids,
         "elapsed_s": round(time.monotonic() - started, 1)}
-    if study and figure["mean_ratio"] is not None and \
-            study["same_condition"]["mean_ratio"] is not None:
-        result["minus_study"] = figure["mean_ratio"] - study["same_condition"]["mean_ratio"]
+    beside = [("the same individual in the study's pipeline",
+               study["individual"]["figure"]["mean_ratio"])] if "individual" in study else []
+    if "quick" in study:
+        beside.append((f"nmes study --quick, its {args.condition} subjects",
+                       study["quick"]["same_condition"]["mean_ratio"]))
+    for what, value in beside:
+        if figure["mean_ratio"] is not None and value is not None:
+            result["minus_study"] = figure["mean_ratio"] - value
+            result["minus_study_what"] = what
+            break
     return result
 
 
