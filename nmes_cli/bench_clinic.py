@@ -66,6 +66,9 @@ DEFAULT_MAX_PW_HOLD_MS = 250.0
 """The bridge's hold limit of the stacks that walk a clinical flow (tests/browser/stack.py's
 ``FLOW_BRIDGE_ARGS``): a host's freeze on the shared machine must not end the pass; missed
 ticks are counted and reported all the same."""
+OUTCOME_RATIO = 0.8
+OUTCOME_STUDY_MARGIN = 0.1
+"""Issue 24, Outcome 7: mean tuned / empirical <= 0.8, and at most 0.1 above the study's."""
 REFERENCES = ("sine", "step")
 FINISHED = ("completed", "stopped")
 JOB_TERMINAL = ("succeeded", "failed", "cancelled")
@@ -730,16 +733,21 @@ def table(result: dict[str, Any]) -> str:
                          f"{emp:26} {_fmt(row['ratio']):>6}")
         lines.append(f"         rho {s['rho']['rho_min_us']}-{s['rho']['rho_max_us']} us, bound "
                      f"{s['pw_upper_us']:g} us; picked "
-                     + ", ".join(f"{ref} #{v['index']} ({v['kind']})"
+                     + ", ".join(f"{ref} #{v['index']} ({v['kind']}"
+                                 + ("" if not v.get("empirical_set") else
+                                    f": the paper's set E{v['empirical_set']}") + ")"
                                  for ref, v in s["picked"].items())
                      + f"; {s['elapsed_s']:.0f} s")
     f = result["figure"]
+    as_empirical = sum(bool(v.get("empirical_set")) for s in result["sessions"]
+                       for v in s["picked"].values())
     lines += ["", f"mean tuned / empirical over {f['ratios']} session-references: "
               f"{_fmt(f['mean_ratio'])}  (sine {_fmt(f['by_reference']['sine']['mean_ratio'])},"
               f" step {_fmt(f['by_reference']['step']['mean_ratio'])}; the study's pooled way: "
               f"sine {_fmt(f['pooled']['sine']['ratio'])}, "
               f"step {_fmt(f['pooled']['step']['ratio'])})",
-              f"NC runs: tuned {f['tuned_nc']}, empirical {f['empirical_nc']}",
+              f"NC runs: tuned {f['tuned_nc']}, empirical {f['empirical_nc']}; recommended "
+              f"gains that are one of the paper's empirical sets: {as_empirical}",
               f"missed ticks: {result['timing']['missed_deadlines']} of "
               f"{result['timing']['ticks']} in {result['timing']['runs']} runs; "
               f"{result['timing']['flagged']} runs flagged (> 0.1 %), worst "
@@ -768,6 +776,12 @@ def table(result: dict[str, Any]) -> str:
     if result.get("minus_study") is not None:
         lines.append(f"clinic - study ({result['minus_study_what']}): "
                      f"{result['minus_study']:+.2f}")
+    goal = f["mean_ratio"] is not None and f["mean_ratio"] <= OUTCOME_RATIO
+    lines.append(f"issue 24's goal: mean tuned / empirical <= {OUTCOME_RATIO:g}: "
+                 f"{'met' if goal else 'not met'}"
+                 + ("" if result.get("minus_study") is None else
+                    f"; no worse than the study's by more than {OUTCOME_STUDY_MARGIN:g}: "
+                    + ("met" if result["minus_study"] <= OUTCOME_STUDY_MARGIN else "not met")))
     lines.append(f"total {result['elapsed_s']:.0f} s")
     return "\n".join(lines)
 

@@ -165,6 +165,9 @@ def test_the_table_says_the_rest_and_the_figure() -> None:
     assert "rest between runs 20 s" in text and "x9" in text
     assert "tuned / empirical over 2 session-references: 0.50" in text
     assert "NC (E2)" in text and "missed ticks: 3 of 6000" in text
+    assert "tuned / empirical <= 0.8: met" in text
+    result["minus_study"], result["minus_study_what"] = 0.15, "the same individual"
+    assert "by more than 0.1: not met" in bc.table(result)
 
 
 # --- the plant device -------------------------------------------------------------------------
