@@ -265,7 +265,7 @@ class RehaStim2Stimulator:
             self._state.notify_all()
         for thread in (self._writer, self._reader):
             if thread.is_alive():
-                thread.join(1.0)
+                thread.join(5.0)  # a loaded machine: a reopen in flight ends first
         self._drop_port()
 
     @property
@@ -448,6 +448,9 @@ class RehaStim2Stimulator:
             port = open_serial(self._path, sm2.BAUD_RATE, parity_even=True, timeout_s=0.02)
         except Exception as exc:  # still settling (udev), or taken by another program
             log.debug("RehaStim2: reopening %s: %s", self._path, exc)
+            return None
+        if self._closing.is_set():  # closed meanwhile: the port is not ours to keep
+            port.close()
             return None
         with self._wire_lock:
             self._port = port
