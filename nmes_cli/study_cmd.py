@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -20,12 +21,23 @@ def register(sub: Any) -> None:
                    help="H1 with two sessions and P1 only (a few minutes)")
     p.add_argument("--out", default="reports/study", help="output folder")
     p.add_argument("--seed", type=int, default=0, help="study seed (which virtual cohort)")
+    p.add_argument("--cohort", choices=("design", "evaluation"), default=None,
+                   help="run and pool the study seeds of a fixed cohort instead of --seed: "
+                        "design (0-1, where the method's choices are made) or evaluation "
+                        "(2-9, kept for the figures); nmes.study.cohort")
     p.add_argument("--workers", type=int, default=None,
                    help="worker processes (default: one per core); results do not depend on it")
     p.add_argument("--no-compare", action="store_true",
                    help="skip the current-session-only model of later sessions")
     p.add_argument("--oracle", action="store_true",
-                   help="diagnostic: also tune on the plant itself (a perfect model); slower")
+                   help="the ceiling: before each tuned run, the best on twins of the plant of "
+                        "the tuned gains, the incumbent, the tuner's candidates and a CMA-ES "
+                        "search of --ceiling-runs plant runs in SPEC 5's box; slow")
+    p.add_argument("--ceiling-runs", type=int, default=None, metavar="N",
+                   help="plant runs of the ceiling's CMA-ES search (default 300)")
+    p.add_argument("--plant-iga", action="store_true",
+                   help="diagnostic: also run the first-session IGA on the plant itself "
+                        "(32 plant runs in the trust region; the former --oracle)")
     p.add_argument("--sessions", type=int, default=None, metavar="N",
                    help="give every subject N sessions instead of the paper's (e.g. 8); "
                         "empirical sets beyond the fifth cycle (nmes.paper)")
@@ -63,9 +75,15 @@ def _fmt(x: float | None) -> str:
 def run(args: argparse.Namespace) -> int:
     """Run the study and write its outputs."""
     from nmes.plant_families import build_plant
-    from nmes.study import SessionOptions, cohort, headline, run_study, session_summary, write_study
+    from nmes.study import SessionOptions, cohort, run_study, write_study
+    from nmes.study.cohort import COHORTS
     from nmes.study.session import REFERENCES
+    from nmes.study.yardstick import CEILING_CMAES_RUNS
 
+    ceiling_runs = CEILING_CMAES_RUNS if args.ceiling_runs is None else args.ceiling_runs
+    if ceiling_runs < 1:
+        print("nmes study: --ceiling-runs must be at least 1", file=sys.stderr)
+        return 2
     if args.seed < 0:
         print("nmes study: --seed must be >= 0", file=sys.stderr)
         return 2
@@ -82,7 +100,11 @@ def run(args: argparse.Namespace) -> int:
     if problem:  # said now, not after minutes of simulation
         print(f"nmes study: cannot write to --out {args.out!r}: {problem}", file=sys.stderr)
         return 2
-    subjects = cohort(args.seed, quick=args.quick, sessions=args.sessions)
+    seeds = COHORTS[args.cohort] if args.cohort else (args.seed,)
+    pooled = len(seeds) > 1
+    # pooled seeds: each individual named with its study seed (H1-2 is H1 of seed 2)
+    subjects = [replace(s, name=f"{s.name}-{seed}") if pooled else s for seed in seeds
+                for s in cohort(seed, quick=args.quick, sessions=args.sessions)]
     plant = args.plant or args.plant_family or "knee"
     try:  # a bad factory is said now, with its reason, not from inside a worker
         for condition in sorted({s.condition for s in subjects}):
@@ -99,13 +121,16 @@ def run(args: argparse.Namespace) -> int:
         print("nmes study: --members must be >= 1 and --uncertainty-k >= 0", file=sys.stderr)
         return 2
     options = SessionOptions(compare_current_only=not args.no_compare,
-                             plant_oracle=args.oracle, ranking_sets=args.ranking_sets,
+                             plant_oracle=args.plant_iga, ceiling=args.oracle,
+                             ceiling_runs=ceiling_runs, ranking_sets=args.ranking_sets,
                              tuner=args.tuner, ensemble_members=members,
                              uncertainty_k=k_std,
                              box={"trust": None, "spec": SPEC_BOX,
                                   "default": DEFAULT_BOX}[args.box],
                              closed_loop_segments=not args.no_closed_loop_segments)
-    print(f"In-silico study, seed {args.seed}, plant {plant}: {len(subjects)} subjects, "
+    which = (f"{args.cohort} cohort (seeds {', '.join(map(str, seeds))})" if args.cohort
+             else f"seed {args.seed}")
+    print(f"In-silico study, {which}, plant {plant}: {len(subjects)} subjects, "
           f"{sum(s.sessions for s in subjects)} sessions")
 
     def progress(spec: Any, sessions: list[Any]) -> None:
@@ -120,43 +145,67 @@ def run(args: argparse.Namespace) -> int:
 
     study = run_study(subjects, workers=args.workers, options=options, progress=progress,
                       plant=plant)
-    command = ("nmes study" + (" --quick" if args.quick else "") + f" --seed {args.seed}"
+    command = ("nmes study" + (" --quick" if args.quick else "")
+               + (f" --cohort {args.cohort}" if args.cohort else f" --seed {args.seed}")
                + (f" --plant {plant}" if args.plant else "")
                + (f" --plant-family {plant}" if args.plant_family else "")
                + (f" --sessions {args.sessions}" if args.sessions else "")
                + (f" --tuner {args.tuner}" if args.tuner != "iga" else ""))
-    meta = {"title": f"virtual cohort ({plant}), seed {args.seed}"
+    meta = {"title": f"virtual cohort ({plant}), {which}"
             + (" (quick)" if args.quick else ""), "plant": plant,
             "command": command + (" --no-compare" if args.no_compare else "")
             + (" --oracle" if args.oracle else "")
+            + (f" --ceiling-runs {ceiling_runs}" if args.ceiling_runs is not None else "")
+            + (" --plant-iga" if args.plant_iga else "")
             + (f" --ranking-sets {args.ranking_sets}" if args.ranking_sets != 30 else "")
             + (f" --box {args.box}" if args.box != "trust" else "")
             + (f" --members {members}" if args.members is not None else "")
             + (f" --uncertainty-k {k_std:g}" if args.uncertainty_k is not None else "")
             + (" --no-closed-loop-segments" if args.no_closed_loop_segments else ""),
-            "seed": args.seed, "quick": args.quick, "sessions": args.sessions,
+            "seed": None if args.cohort else args.seed, "cohort": args.cohort,
+            "study_seeds": list(seeds), "quick": args.quick, "sessions": args.sessions,
             "tuner": args.tuner,
             "workers": study.workers,
             "elapsed_s": study.elapsed_s,
             "subjects": [{"name": s.name, "condition": s.condition, "sessions": s.sessions,
                           "seed": s.seed} for s in subjects]}
     paths = write_study(study.results, args.out, meta)
-    sessions = [session_summary(o) for outs in study.results.values() for o in outs]
-    for ref, d in headline(sessions).items():
+    import json
+
+    heads = json.loads(paths["json"].read_text(encoding="utf-8"))["headline"]
+    for ref, d in heads.items():
         e, t = d["empirical"], d["tuned"]
         ratio = d["ratio_tuned_to_empirical"]
         print(f"{ref}: mean RMSE empirical {_fmt(e['mean_rmse_deg'])} deg "
               f"(NC {e['nc']}/{e['runs']}) -> tuned {_fmt(t['mean_rmse_deg'])} deg "
               f"(NC {t['nc']}/{t['runs']}), ratio {_fmt(ratio)}"
-              + (f"; tuned on the plant itself {_fmt(d['plant_oracle']['mean_rmse_deg'])} deg"
-                 f" (tuned / plant-tuned {_fmt(d['ratio_tuned_to_oracle'])})"
+              + (f"; plant-IGA diagnostic {_fmt(d['plant_oracle']['mean_rmse_deg'])} deg"
+                 f" (tuned / plant-IGA {_fmt(d['ratio_tuned_to_oracle'])})"
                  if "plant_oracle" in d else "")
               + f"; median ranking Spearman {_fmt(d['prediction']['median_spearman'])}"
               f" (model's RMSE {_fmt(d['prediction']['median_spearman_rmse'])})"
               f" over {d['prediction']['tunings_checked']} tunings")
+        print(f"  {ref} yardstick: {yardstick_line(d)}")
     print(f"wrote {paths['markdown']}, {paths['json']}, {paths['html']} "
           f"({study.elapsed_s:.0f} s, {study.workers} workers)")
     return 0
+
+
+def yardstick_line(d: dict[str, Any]) -> str:
+    """One line of a reference's paired headline (study.json's ``headline.<ref>``)."""
+    def ratio(x: dict[str, Any], key: str) -> str:
+        ci = x.get("ci95")
+        return _fmt(x.get(key)) + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "")
+
+    b = d["baselines"]
+    return (f"paired tuned / empirical {ratio(d['paired'], 'ratio')} (n {d['paired']['n']}), "
+            f"first session {ratio(d['first_session'], 'ratio_tuned_to_empirical')}, "
+            f"later {ratio(d['later_sessions'], 'ratio_tuned_to_empirical')}; tuned / "
+            f"best empirical so far {ratio(b['best_empirical_so_far'], 'ratio_tuned_to_baseline')}"
+            f", / incumbent {ratio(b['incumbent'], 'ratio_tuned_to_baseline')}, / population "
+            f"set {ratio(b['population_set'], 'ratio_tuned_to_baseline')}; tuned / ceiling "
+            f"{_fmt(d.get('ratio_tuned_to_ceiling'))}; NC tuned {d['nc']['tuned']}, "
+            f"empirical {d['nc']['empirical']} of {d['nc']['runs']}")
 
 
 def _unwritable(folder: Path) -> str | None:

@@ -57,6 +57,18 @@ PAPER_SESSIONS: tuple[tuple[str, str, int], ...] = (
 )
 """(name, condition, sessions) of the paper's participants, in the order of its tables."""
 
+DESIGN_SEEDS: tuple[int, ...] = (0, 1)
+"""Study seeds the method's choices may be made on (``nmes study --cohort design``): the trust
+radius, k = 0, the population set (:data:`nmes.study.yardstick.POPULATION_SET`) were chosen
+on them. Fixed before any evaluation figure was taken (issue 25)."""
+
+EVALUATION_SEEDS: tuple[int, ...] = tuple(range(2, 10))
+"""Study seeds kept for evaluation only (``nmes study --cohort evaluation``): no choice of the
+method may look at them; the headline the docs report is theirs, both plant families."""
+
+COHORTS: dict[str, tuple[int, ...]] = {"design": DESIGN_SEEDS, "evaluation": EVALUATION_SEEDS}
+"""The named cohorts of ``nmes study --cohort``."""
+
 QUICK_SESSIONS: tuple[tuple[str, str, int], ...] = (("H1", "healthy", 2), ("P1", "sci", 1))
 """The ``--quick`` cohort: H1 with two sessions (first and later-session pipeline) and P1."""
 

@@ -81,6 +81,14 @@ from nmes.study.cohort import (
     session_seeds,
 )
 from nmes.study.prediction import ModelView, RankingCheck, ranking_check
+from nmes.study.yardstick import (
+    CEILING_CMAES_RUNS,
+    POPULATION_SET,
+    CeilingSearch,
+    TwinSetup,
+    ceiling_search,
+)
+from nmes.trust import best_safe_run
 from nmes.tuning import (
     UNCERTAINTY_K,
     GainBox,
@@ -106,9 +114,15 @@ ROLES = (ROLE_RHO_TEST, ROLE_IDENTIFICATION, ROLE_TUNED, ROLE_EMPIRICAL,
 """Roles of a session's recordings. Only identification, tuned and empirical are history
 (:attr:`SessionOutcome.history`); the comparison runs exist for the study's comparison only."""
 
+TWIN_SETS = ("empirical", "best_empirical_so_far", "incumbent", "population_set")
+"""The gain sets run on twins of the plant in the tuned run's state (issue 25's yardstick):
+the session's empirical set (the paired comparison) and baselines (a), (b) and (c)."""
+
 _RUN_ROLE = {"tuned": ROLE_TUNED, "empirical": ROLE_EMPIRICAL,
-             "current_only": ROLE_COMPARISON_TUNED, "plant_oracle": "plant_oracle"}
-"""Role (and name part) of a controlled run by gain set; the last two run on knee copies."""
+             "current_only": ROLE_COMPARISON_TUNED, "plant_oracle": "plant_oracle",
+             "ceiling": "ceiling", **{f"twin_{t}": f"twin-{t}" for t in TWIN_SETS}}
+"""Role (and name part) of a controlled run by gain set; all but the first two run on knee
+copies."""
 
 TUNERS = ("iga", "bayes")
 """Who picks a later session's tuned gains (:attr:`SessionOptions.tuner`)."""
@@ -138,10 +152,17 @@ class SessionOptions:
     ranking_sets : with n > 0, before each tuned run the model's and the plant's J of n gain
         sets drawn in the tuning's box are compared (:mod:`nmes.study.prediction`; plant runs
         on copies of the plant); ``nmes study`` uses 30. 0 skips the check.
-    plant_oracle : diagnostic: also run the IGA (``first-session`` preset) with the plant itself
-        as the model, on copies of the knee taken just before each tuned run, and run its best
-        gains on such a copy. What the tuning would give with a perfect model: it separates the
-        model's share of the tracking error from that of the objective and of the plant.
+    ceiling : the yardstick's ceiling (``nmes study --oracle``): before each tuned run, the
+        best by reported RMSE on twins of the plant in the tuned run's state of the tuned
+        gains, the incumbent, every candidate the tuner returned and a CMA-ES search of
+        ``ceiling_runs`` plant runs in SPEC 5's whole box
+        (:func:`nmes.study.yardstick.ceiling_search`).
+    ceiling_runs : the ceiling's CMA-ES budget (plant runs; the study uses 300).
+    plant_oracle : diagnostic (``nmes study --plant-iga``): also run the IGA
+        (``first-session`` preset) with the plant itself as the model, on copies of the knee
+        taken just before each tuned run, and run its best gains on such a copy. What the
+        tuning would give with a perfect model: it separates the model's share of the
+        tracking error from that of the objective and of the plant.
     closed_loop_segments : in the first session, the conservative closed-loop segments of
         :func:`nmes.protocols.closed_loop_segments` follow the identification run and join its
         training data (20 s more stimulation).
@@ -158,6 +179,8 @@ class SessionOptions:
     run_s: float | None = None
     identification_s: float | None = None
     plant_oracle: bool = False
+    ceiling: bool = False
+    ceiling_runs: int = CEILING_CMAES_RUNS
     closed_loop_segments: bool = True
     ensemble_members: int = ENSEMBLE_MEMBERS
     box: GainBox | None = None
@@ -237,7 +260,12 @@ class SessionOutcome:
     runs : the four controlled runs in the order they were made.
     comparison : the current-only model (later sessions with ``compare_current_only``).
     oracle : per reference, the run of the gains the IGA finds on the plant itself (with
-        ``plant_oracle``), on a copy of the knee in the state of the real tuned run.
+        ``plant_oracle``: the plant-IGA diagnostic), on a copy of the knee in the state of
+        the real tuned run.
+    twins : per reference, the runs of :data:`TWIN_SETS` on twins of the plant in the state
+        of the real tuned run (the paired comparison and the baselines).
+    ceiling : per reference, the ceiling search (with ``ceiling``), and ``ceiling_runs`` the
+        run of its best gains on a twin.
     proposals : per reference, the Bayesian optimiser's proposal (``tuner="bayes"``, later
         sessions; empty otherwise); it gave the tuned gains where
         :func:`nmes.bayes.proposal_preferred`.
@@ -264,6 +292,10 @@ class SessionOutcome:
     ranking: dict[str, RankingCheck] | None = None
     elapsed_s: float = 0.0
     ensemble: ModelEnsemble | None = None
+    twins: dict[str, dict[str, RunOutcome]] = field(default_factory=dict)
+    ceiling: dict[str, CeilingSearch] | None = None
+    ceiling_runs: dict[str, RunOutcome] = field(default_factory=dict)
+    individual_seed: int | None = None
 
     @property
     def label(self) -> str:
@@ -309,18 +341,32 @@ def roman(n: int) -> str:
     return "x" * tens + ones[units]
 
 
-def run_order(session_index: int) -> list[tuple[str, str]]:
+def order_lead(individual_seed: int) -> int:
+    """0 or 1: shifts :func:`run_order`'s alternation per individual.
+
+    The individual ``100 N + k`` (study seed N, subject k; :func:`~nmes.study.cohort.subject_seed`)
+    gets ``(N + k - 1) % 2``: H1 of study seed 0 starts tuned-first, and every (subject,
+    session) slot swaps its lead from one study seed to the next, so over an even number of
+    study seeds (the design seeds 0-1, the evaluation seeds 2-9) each gain set goes first in
+    exactly half of the sessions of each reference.
+    """
+    return (int(individual_seed) // 100 + int(individual_seed) % 100 - 1) % 2
+
+
+def run_order(session_index: int, individual_seed: int | None = None) -> list[tuple[str, str]]:
     """The session's controlled runs as (reference, gain set), in order.
 
-    Sine first, then step, as in the paper. The gain sets are counterbalanced (ABBA): in even
-    sessions (i, iii, v) sine runs tuned then empirical and step empirical then tuned; odd
-    sessions swap both. So in every session each gain set goes first once, and for each
-    reference the first slot alternates between sessions: residual fatigue after the 3 min rest
-    favours neither gain set.
+    Sine first, then step, as in the paper. The gain sets are counterbalanced (ABBA): in
+    sessions i, iii, v sine runs tuned then empirical and step empirical then tuned; sessions
+    ii, iv swap both. So in every session each gain set goes first once, and for each reference
+    the first slot alternates between sessions: residual fatigue after the 3 min rest favours
+    neither gain set. With ``individual_seed`` the alternation starts at
+    :func:`order_lead` (the study passes it): exact balance over a pooled cohort.
     """
     if session_index < 0:
         raise ValueError(f"session_index must be >= 0, got {session_index}")
-    first, second = ("tuned", "empirical") if session_index % 2 == 0 else ("empirical", "tuned")
+    lead = session_index + (0 if individual_seed is None else order_lead(individual_seed))
+    first, second = ("tuned", "empirical") if lead % 2 == 0 else ("empirical", "tuned")
     return [("sine", first), ("sine", second), ("step", second), ("step", first)]
 
 
@@ -425,6 +471,49 @@ def _plant_oracle(ctx: _Context, model: ModelEnsemble, reference: str, order: in
                             np.random.default_rng(seed))
     return ctx.controlled(model, reference, "plant_oracle", RiseGains(*map(float, genes[0])),
                           order, knee=copy.deepcopy(ctx.knee))
+
+
+def best_empirical_so_far(past: Sequence[RunObservation]) -> RiseGains | None:
+    """Baseline (a): the empirical set of lowest RMSE among the patient's past empirical runs
+    of one reference (NC runs count with their RMSE), or None before any."""
+    emp = [o for o in past if o.gain_set == "empirical"]
+    return RiseGains(*min(emp, key=lambda o: o.rmse_deg).gains) if emp else None
+
+
+def _twin_runs(ctx: _Context, model: ModelEnsemble, reference: str, order: int,
+               empirical: RiseGains, past: Sequence[RunObservation],
+               ) -> dict[str, RunOutcome]:
+    """The session's empirical set and baselines (a), (b), (c) on twins of the knee in the
+    state of the real tuned run (``copy.deepcopy``: same state, same noise draws).
+
+    Without a past empirical run (first session) baseline (a) is the session's set, the
+    clinician's only one; without a past safe run, the incumbent (b) is too.
+    """
+    incumbent = best_safe_run(past)
+    sets = {"empirical": empirical,
+            "best_empirical_so_far": best_empirical_so_far(past) or empirical,
+            "incumbent": RiseGains(*incumbent.gains) if incumbent is not None else empirical,
+            "population_set": POPULATION_SET[reference]}
+    state = copy.deepcopy(ctx.knee)
+    return {name: ctx.controlled(model, reference, f"twin_{name}", gains, order,
+                                 knee=copy.deepcopy(state))
+            for name, gains in sets.items()}
+
+
+def _ceiling(ctx: _Context, model: ModelEnsemble, reference: str, order: int,
+             tuned: RiseGains, tuning: TuningResult, past: Sequence[RunObservation],
+             seed: int) -> tuple[CeilingSearch, RunOutcome]:
+    """The ceiling search of one tuned run, and its best gains' run on a twin."""
+    state = copy.deepcopy(ctx.knee)
+    incumbent = best_safe_run(past)
+    search = ceiling_search(
+        TwinSetup(reference, ctx.condition, ctx.rho.rho_min_us, ctx.pw_upper_us,
+                  ctx.options.run_s), state,
+        tuned=tuned.as_tuple(), incumbent=None if incumbent is None else incumbent.gains,
+        candidates=[c.gains.as_tuple() for c in tuning.candidates],
+        seed=seed + REFERENCES.index(reference), cmaes_runs=ctx.options.ceiling_runs)
+    return search, ctx.controlled(model, reference, "ceiling", search.gains, order,
+                                  knee=copy.deepcopy(state))
 
 
 def _propose(ctx: _Context, ensemble: ModelEnsemble, tuning: dict[str, TuningResult],
@@ -539,7 +628,10 @@ def simulate_session(
     runs: list[RunOutcome] = []
     oracle: dict[str, RunOutcome] | None = {} if opts.plant_oracle else None
     ranking: dict[str, RankingCheck] | None = {} if opts.ranking_sets > 0 else None
-    for order, (ref, gain_set) in enumerate(run_order(session_index)):
+    ceiling: dict[str, CeilingSearch] | None = {} if opts.ceiling else None
+    twins: dict[str, dict[str, RunOutcome]] = {}
+    ceiling_runs: dict[str, RunOutcome] = {}
+    for order, (ref, gain_set) in enumerate(run_order(session_index, seed)):
         if gain_set == "tuned" and ranking is not None:  # on copies: the session is unchanged
             ranking[ref] = ranking_check(
                 _model_view(ctx, ensemble, ref), knee, reference=ref, condition=condition,
@@ -553,6 +645,13 @@ def simulate_session(
             comparison.runs[ref] = ctx.controlled(
                 comparison.ensemble, ref, "current_only", comparison.gains[ref], order,
                 knee=twin, simulated_angle_deg=comparison.tuning[ref].best.angle_deg)
+        if gain_set == "tuned":  # the yardstick's twins: the real session is unchanged
+            twins[ref] = _twin_runs(ctx, ensemble, ref, order, emp,
+                                    (past_observations or {}).get(ref, ()))
+            if ceiling is not None:
+                ceiling[ref], ceiling_runs[ref] = _ceiling(
+                    ctx, ensemble, ref, order, tuned[ref], tuning[ref],
+                    (past_observations or {}).get(ref, ()), seeds["oracle"])
         if gain_set == "tuned":
             sim = (None if ref in proposals and proposal_preferred(proposals[ref])
                    else tuning[ref].best.angle_deg)
@@ -572,7 +671,8 @@ def simulate_session(
         recordings=ctx.recordings, model=model, fit_report=fit_report, tuning=tuning,
         tuned_gains=tuned, empirical=emp, runs=runs, comparison=comparison, oracle=oracle,
         proposals=proposals, ranking=ranking, elapsed_s=time.perf_counter() - started,
-        ensemble=ensemble,
+        ensemble=ensemble, twins=twins, ceiling=ceiling, ceiling_runs=ceiling_runs,
+        individual_seed=int(seed),
     )
 
 

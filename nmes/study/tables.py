@@ -19,7 +19,13 @@ import numpy as np
 from nmes.bayes import proposal_preferred
 from nmes.control import RiseGains
 from nmes.study.prediction import trajectory_rmse_deg
-from nmes.study.session import REFERENCES, RunOutcome, SessionOutcome, run_order
+from nmes.study.session import REFERENCES, RunOutcome, SessionOutcome
+from nmes.study.yardstick import (
+    STEP_SETTLED_AFTER_S,
+    paired_ratio,
+    reported_rmse_deg,
+    rmse_after_deg,
+)
 from nmes.tuning import GAIN_NAMES
 
 Summary = dict[str, Any]
@@ -44,8 +50,12 @@ def run_summary(run: RunOutcome) -> Summary:
     the two tracking RMSEs)."""
     m = run.metrics
     rec = run.recording
-    real_rmse = float(np.sqrt(np.mean((rec.angle_deg - rec.ref_deg) ** 2)))
+    real_rmse = reported_rmse_deg(rec)
+    settled = (rmse_after_deg(rec) if run.reference == "step"
+               and rec.t_s[-1] - rec.t_s[0] >= STEP_SETTLED_AFTER_S else None)
     return {
+        "rmse_reported_deg": real_rmse, "nc": m.rmse_deg is None,
+        "rmse_after_5s_deg": _num(settled),
         "sim_vs_real_rmse_deg": _num(trajectory_rmse_deg(run.simulated_angle_deg,
                                                          rec.angle_deg)),
         "abs_rmse_error_deg": _num(abs(run.simulated_rmse_deg - real_rmse)),
@@ -88,7 +98,8 @@ def session_summary(outcome: SessionOutcome) -> Summary:
         "label": o.label, "days_since_previous": o.days_since_previous,
         "rho_min_us": o.rho.rho_min_us, "rho_max_us": o.rho.rho_max_us,
         "pw_upper_us": o.pw_upper_us, "near_limit": o.rho.near_limit,
-        "run_order": [list(p) for p in run_order(o.session_index)],
+        "individual_seed": o.individual_seed,
+        "run_order": [[r.reference, r.gain_set] for r in sorted(o.runs, key=lambda r: r.order)],
         "empirical_gains": gains_dict(o.empirical),
         "tuned_gains": {ref: gains_dict(g) for ref, g in o.tuned_gains.items()},
         "runs": runs,
@@ -111,6 +122,11 @@ def session_summary(outcome: SessionOutcome) -> Summary:
                          else {ref: run_summary(r) for ref, r in o.oracle.items()}),
         "ranking": (None if o.ranking is None
                     else {ref: r.to_dict() for ref, r in o.ranking.items()}),
+        "twins": {ref: {name: run_summary(r) for name, r in runs_.items()}
+                  for ref, runs_ in o.twins.items()},
+        "ceiling": (None if o.ceiling is None
+                    else {ref: {**c.to_dict(), "run": run_summary(o.ceiling_runs[ref])}
+                          for ref, c in o.ceiling.items()}),
         "bayes_proposals": {ref: {**p.to_dict(), "run": proposal_preferred(p)}
                             for ref, p in o.proposals.items()},
         "elapsed_s": o.elapsed_s,
@@ -303,8 +319,108 @@ def headline(sessions: Sequence[Summary]) -> dict[str, dict[str, Any]]:
             d["ratio_tuned_to_oracle"] = tun_o / ora if tun_o is not None and ora else None
         d["prediction"] = _prediction(sessions, ref)
         d["by_session"] = _by_session(sessions, ref)
+        _yardstick(d, sessions, ref)
         out[ref] = d
     return out
+
+
+BASELINES = ("best_empirical_so_far", "incumbent", "population_set")
+"""The yardstick's baselines (a), (b), (c): twins of the tuned run's plant state."""
+
+
+def _session_id(s: Summary) -> str:
+    seed = s.get("individual_seed")
+    return f"{s['subject']} {s['label']}" + (f" (individual {seed})" if seed is not None else "")
+
+
+def _paired(rows: Sequence[tuple[Summary, float, float]]) -> dict[str, Any]:
+    return paired_ratio([t for _s, t, _o in rows], [o for _s, _t, o in rows])
+
+
+def _yardstick(d: dict[str, Any], sessions: Sequence[Summary], ref: str) -> None:
+    """The paired headline of ``ref`` (issue 25) into ``d``: tuned vs the session's
+    empirical set and vs the baselines, each on twins of the tuned run's plant state; the
+    ceiling with ``--oracle``; NC runs counted with their whole-run RMSE and listed."""
+    paired = [s for s in sessions if "tuned" in s["runs"].get(ref, {})
+              and ref in (s.get("twins") or {})]
+
+    def rows(other: str, group: Sequence[Summary], key: str = "rmse_reported_deg",
+             ) -> list[tuple[Summary, float, float]]:
+        return [(s, s["runs"][ref]["tuned"][key], s["twins"][ref][other][key]) for s in group
+                if s["runs"][ref]["tuned"].get(key) is not None
+                and s["twins"][ref][other].get(key) is not None]
+
+    first = [s for s in paired if s["session"] == 1]
+    later = [s for s in paired if s["session"] > 1]
+    emp_rows = rows("empirical", paired)
+    d["paired"] = {**_paired(emp_rows), "pairs": [
+        {"session": _session_id(s), "tuned_rmse_deg": t, "empirical_rmse_deg": o,
+         "ratio": t / o, "tuned_nc": s["runs"][ref]["tuned"]["nc"],
+         "empirical_nc": s["twins"][ref]["empirical"]["nc"]} for s, t, o in emp_rows]}
+    d["first_session"] = _group_ratio(rows("empirical", first))
+    d["later_sessions"].update(_group_ratio(rows("empirical", later)))
+    d["baselines"] = {}
+    for name in BASELINES:
+        b = _paired(rows(name, paired))
+        d["baselines"][name] = {
+            "ratio_tuned_to_baseline": b["ratio"], "ci95": b["ci95"], "n": b["n"],
+            "first_session": _group_ratio(rows(name, first), "ratio_tuned_to_baseline"),
+            "later_sessions": _group_ratio(rows(name, later), "ratio_tuned_to_baseline"),
+            "nc": sum(bool(s["twins"][ref][name]["nc"]) for s in paired),
+            "mean_rmse_deg": _mean(s["twins"][ref][name]["rmse_reported_deg"] for s in paired)}
+    tuned_nc = [_session_id(s) for s in paired if s["runs"][ref]["tuned"]["nc"]]
+    emp_nc = [_session_id(s) for s in paired if s["twins"][ref]["empirical"]["nc"]]
+    real_emp_nc = [_session_id(s) for s in sessions
+                   if s["runs"].get(ref, {}).get("empirical", {}).get("nc")]
+    d["nc"] = {"tuned": len(tuned_nc), "empirical": len(emp_nc), "runs": len(paired),
+               "tuned_sessions": tuned_nc, "empirical_sessions": emp_nc,
+               "empirical_real_runs": len(real_emp_nc),
+               "empirical_real_sessions": real_emp_nc,
+               "rule": "an NC run counts with its RMSE over the whole run it made"}
+    if ref == "step":
+        settled = rows("empirical", paired, "rmse_after_5s_deg")
+        d["after_5s"] = {**_paired(settled),
+                         "tuned_mean_rmse_deg": _mean(t for _s, t, _o in settled),
+                         "empirical_mean_rmse_deg": _mean(o for _s, _t, o in settled)}
+        d["avstd_op"] = {name: _op(run for run in runs_)
+                         for name, runs_ in (
+                             ("tuned", [s["runs"][ref]["tuned"] for s in paired]),
+                             ("empirical", [s["twins"][ref]["empirical"] for s in paired]))}
+    ceiling = [s for s in paired if (s.get("ceiling") or {}).get(ref)]
+    if ceiling:
+        c_rows = [(s, s["runs"][ref]["tuned"]["rmse_reported_deg"],
+                   s["ceiling"][ref]["rmse_deg"]) for s in ceiling]
+        c = _paired(c_rows)
+        d["ratio_tuned_to_ceiling"] = c["ratio"]
+        sources: dict[str, int] = {}
+        for s in ceiling:
+            sources[s["ceiling"][ref]["source"]] = sources.get(s["ceiling"][ref]["source"],
+                                                               0) + 1
+        d["ceiling"] = {"ratio_tuned_to_ceiling": c["ratio"], "ci95": c["ci95"], "n": c["n"],
+                        "first_session": _group_ratio(
+                            [r for r in c_rows if r[0]["session"] == 1],
+                            "ratio_tuned_to_ceiling"),
+                        "mean_rmse_deg": _mean(o for _s, _t, o in c_rows),
+                        "best_source_counts": sources,
+                        "plant_runs_per_search": _mean(s["ceiling"][ref]["plant_runs"]
+                                                       for s in ceiling),
+                        "mean_search_s": _mean(s["ceiling"][ref]["elapsed_s"]
+                                               for s in ceiling)}
+    else:
+        d["ratio_tuned_to_ceiling"] = None
+
+
+def _group_ratio(rows: Sequence[tuple[Summary, float, float]],
+                 key: str = "ratio_tuned_to_empirical") -> dict[str, Any]:
+    p = _paired(rows)
+    return {key: p["ratio"], "ci95": p["ci95"], "n": p["n"],
+            "max_pair_ratio": max((t / o for _s, t, o in rows), default=None)}
+
+
+def _op(runs: Iterable[Summary]) -> dict[str, Any]:
+    ops = [r["avstd_op_deg"] for r in runs if r.get("avstd_op_deg") is not None]
+    return {"runs": len(ops), "mean_op_deg": _mean(o[0] for o in ops),
+            "mean_op_std_deg": _mean(o[1] for o in ops)}
 
 
 def _by_session(sessions: Sequence[Summary], ref: str) -> list[dict[str, Any]]:
