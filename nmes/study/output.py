@@ -31,11 +31,17 @@ PLOT_EVERY = 4
 def _section_tables(sessions: Sequence[Summary]) -> list[tuple[str, str, list[str],
                                                              list[list[str]]]]:
     """(key, title, header, rows) of every table, in the order of the paper."""
+    head = tables.headline(sessions)
     return [
-        ("headline", "Headline: mean RMSE over all runs",
-         tables.HEADLINE_HEADER, tables.headline_rows(tables.headline(sessions))),
+        ("yardstick", "The yardstick: tuned vs the empirical set and the baselines, paired "
+         "on twins of the plant (geometric mean ratio of RMSE, bootstrap 95 % CI)",
+         tables.YARDSTICK_HEADER, tables.yardstick_rows(head)),
+        ("pairs", "Paired runs (every session; NC counted with its whole-run RMSE)",
+         tables.PAIRS_HEADER, tables.pairs_rows(head)),
+        ("headline", "Mean RMSE over all real runs (not paired)",
+         tables.HEADLINE_HEADER, tables.headline_rows(head)),
         ("by_session", "Learning curve: mean RMSE per session number",
-         tables.BY_SESSION_HEADER, tables.by_session_rows(tables.headline(sessions))),
+         tables.BY_SESSION_HEADER, tables.by_session_rows(head)),
         ("sine", "Sine reference (paper's Table 2)",
          tables.tracking_header("sine"), tables.tracking_rows(sessions, "sine")),
         ("step", "Step reference (paper's Table 3)",
@@ -46,12 +52,19 @@ def _section_tables(sessions: Sequence[Summary]) -> list[tuple[str, str, list[st
          tables.GAINS_HEADER, tables.gains_rows(sessions)),
         ("comparison", "Past-data model vs current-session model (the paper's future work)",
          tables.COMPARISON_HEADER, tables.comparison_rows(sessions)),
-    ] + ([("oracle", "Diagnostic: the IGA on the plant itself (a perfect model)",
+    ] + ([("oracle", "Diagnostic: the plant-IGA (the first-session IGA on the plant itself, "
+           "in the trust region; not a ceiling)",
            tables.ORACLE_HEADER, tables.oracle_rows(sessions))]
          if any(s.get("plant_oracle") for s in sessions) else [])
 
 
 NOTES = """\
+The yardstick (docs/study.md): just before each real tuned run the plant is copied; the
+session's empirical set, the best empirical set so far (a), the incumbent (b) and the fixed
+population set (c) run on such twins, so each pair starts from one plant state. Ratios are
+exp(mean log(tuned / other)) over the sessions with a seeded bootstrap 95 % interval; an NC run
+counts with its RMSE over the whole run. The ceiling (--oracle) is the best on twins of the
+tuned gains, the incumbent, the tuner's candidates and a CMA-ES search in SPEC 5's box.
 Proposed = IGA-tuned gains (the top-ranked candidate). RMSE over the whole run, NC when the leg
 never came within 5 deg of the reference; TEC by the strict rule of SPEC 6. Avg. (std) over the
 sessions with a value, population std; (*) when one session has a value. Identification: Corr.

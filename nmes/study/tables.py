@@ -327,6 +327,24 @@ def headline(sessions: Sequence[Summary]) -> dict[str, dict[str, Any]]:
 BASELINES = ("best_empirical_so_far", "incumbent", "population_set")
 """The yardstick's baselines (a), (b), (c): twins of the tuned run's plant state."""
 
+HEADLINE_KEYS = (
+    "first_session.ratio_tuned_to_empirical", "later_sessions.ratio_tuned_to_empirical",
+    "paired.ratio", "paired.ci95", "ratio_tuned_to_ceiling",
+    *(f"baselines.{b}.{k}" for b in BASELINES for k in ("ratio_tuned_to_baseline", "ci95")),
+    "nc.tuned", "nc.empirical")
+"""The keys of ``headline.<sine|step>`` every study fills (issue 25), dotted paths;
+``ratio_tuned_to_ceiling`` is None without ``--oracle``, a ratio None without sessions of
+its kind (e.g. no later session) and an interval None with fewer than two pairs."""
+
+
+def headline_value(d: dict[str, Any], key: str) -> Any:
+    """The value at a dotted path of :data:`HEADLINE_KEYS` in one reference's headline
+    (KeyError if the path is missing)."""
+    value: Any = d
+    for part in key.split("."):
+        value = value[part]
+    return value
+
 
 def _session_id(s: Summary) -> str:
     seed = s.get("individual_seed")
@@ -531,3 +549,57 @@ def by_session_rows(h: dict[str, dict[str, Any]]) -> list[list[str]]:
 def _fmt_nc(d: dict[str, Any]) -> str:
     text = fmt(d["mean_rmse_deg"], 2)
     return text + (f" ({d['nc']} NC)" if d["nc"] else "")
+
+
+# --- the yardstick (issue 25) -------------------------------------------------------------
+
+YARDSTICK_HEADER = [
+    "reference", "pairs", "tuned / empirical (paired) [95 % CI]", "first session",
+    "later sessions", "tuned / best empirical so far", "tuned / incumbent",
+    "tuned / population set", "tuned / ceiling", "NC tuned", "NC empirical",
+    "step after 5 s: tuned / empirical", "AvStd OP tuned; empirical (deg)"]
+
+
+def _ratio_ci(ratio: float | None, ci: Sequence[float] | None) -> str:
+    if ratio is None:
+        return "-"
+    return f"{ratio:.2f}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "")
+
+
+def yardstick_rows(h: dict[str, dict[str, Any]]) -> list[list[str]]:
+    """The headline's paired ratios per reference (study.json's ``headline.<ref>`` keys)."""
+    rows = []
+    for ref, d in h.items():
+        if "paired" not in d:
+            continue
+        b = d["baselines"]
+        op = d.get("avstd_op")
+        rows.append([
+            ref, str(d["paired"]["n"]), _ratio_ci(d["paired"]["ratio"], d["paired"]["ci95"]),
+            _ratio_ci(d["first_session"]["ratio_tuned_to_empirical"], d["first_session"]["ci95"]),
+            _ratio_ci(d["later_sessions"]["ratio_tuned_to_empirical"],
+                      d["later_sessions"]["ci95"]),
+            *(_ratio_ci(b[n]["ratio_tuned_to_baseline"], b[n]["ci95"]) for n in BASELINES),
+            _ratio_ci(d.get("ratio_tuned_to_ceiling"), (d.get("ceiling") or {}).get("ci95")),
+            f"{d['nc']['tuned']}/{d['nc']['runs']}", f"{d['nc']['empirical']}/{d['nc']['runs']}",
+            _ratio_ci(d["after_5s"]["ratio"], d["after_5s"]["ci95"]) if "after_5s" in d else "-",
+            (f"{fmt(op['tuned']['mean_op_deg'], 1)} ({fmt(op['tuned']['mean_op_std_deg'], 2)}); "
+             f"{fmt(op['empirical']['mean_op_deg'], 1)} "
+             f"({fmt(op['empirical']['mean_op_std_deg'], 2)})") if op else "-"])
+    return rows
+
+
+PAIRS_HEADER = ["reference", "session", "tuned RMSE (deg)", "empirical RMSE on the twin (deg)",
+                "ratio", "NC"]
+
+
+def pairs_rows(h: dict[str, dict[str, Any]]) -> list[list[str]]:
+    """Every pair of the paired comparison, NC runs marked (never dropped)."""
+    rows = []
+    for ref, d in h.items():
+        for p in (d.get("paired") or {}).get("pairs", []):
+            nc = ", ".join(n for n, flag in (("tuned", p["tuned_nc"]),
+                                             ("empirical", p["empirical_nc"])) if flag)
+            rows.append([ref, p["session"], fmt(p["tuned_rmse_deg"], 2),
+                         fmt(p["empirical_rmse_deg"], 2), fmt(p["ratio"], 2), nc or "-"])
+    return rows

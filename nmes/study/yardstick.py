@@ -45,12 +45,14 @@ CEILING_CMAES_SIGMA = 0.25
 """CMA-ES's initial step in the box scaled to [0, 1]^4 (as :func:`nmes.tuning.tune_cmaes`)."""
 
 POPULATION_SET: dict[str, RiseGains] = {
-    "sine": RiseGains(1.0, 2.0, 30.0, 5.0),
-    "step": RiseGains(1.0, 2.0, 30.0, 5.0),
+    "sine": RiseGains(5.0, 2.0, 15.0, 3.0),
+    "step": RiseGains(5.0, 2.0, 15.0, 3.0),
 }
 """Baseline (c): one fixed gain set per reference for every patient, chosen on the design
 cohorts only (:data:`nmes.study.cohort.DESIGN_SEEDS`) by :func:`choose_population_set`
-(``python -m nmes.study.yardstick``); docs/study.md, "The yardstick", has the choice."""
+(``python -m nmes.study.yardstick``): of 32 sets, the paper's set 4 had the lowest geometric
+mean RMSE over the 8 design individuals for both references (sine 4.60 deg, step 4.99 deg);
+docs/study.md, "The yardstick"."""
 
 
 # --- metrics of a run ----------------------------------------------------------------------
@@ -107,14 +109,17 @@ def bootstrap_mean_ci(values: Sequence[float] | FloatArray, *, seed: int = BOOTS
 def paired_ratio(tuned: Sequence[float], other: Sequence[float], *,
                  seed: int = BOOTSTRAP_SEED) -> dict[str, Any]:
     """The paired comparison: ``ratio`` = exp(mean log(tuned / other)) and ``ci95`` its
-    bootstrap 95 % interval as ratios, with ``n`` pairs and ``log_ratio_mean``; ratio and
-    interval None without pairs."""
+    bootstrap 95 % interval as ratios, with ``n`` pairs and ``log_ratio_mean``; ratio None
+    without pairs, interval None with fewer than two (one pair says nothing of the spread)."""
     logs = paired_log_ratios(tuned, other)
     if logs.size == 0:
         return {"n": 0, "ratio": None, "ci95": None, "log_ratio_mean": None}
-    lo, hi = bootstrap_mean_ci(logs, seed=seed)
-    return {"n": int(logs.size), "ratio": math.exp(float(logs.mean())),
-            "ci95": [math.exp(lo), math.exp(hi)], "log_ratio_mean": float(logs.mean())}
+    ci = None
+    if logs.size >= 2:
+        lo, hi = bootstrap_mean_ci(logs, seed=seed)
+        ci = [math.exp(lo), math.exp(hi)]
+    return {"n": int(logs.size), "ratio": math.exp(float(logs.mean())), "ci95": ci,
+            "log_ratio_mean": float(logs.mean())}
 
 
 # --- runs on twins of the plant ------------------------------------------------------------

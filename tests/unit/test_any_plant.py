@@ -17,7 +17,7 @@ import pytest
 from nmes.plant import Plant, VirtualKnee
 from nmes.plant_families import build_plant, plant_factory
 from nmes.protocols import run_rho_tests
-from nmes.study import SubjectSpec, cohort, run_study, session_summary, tables
+from nmes.study import SubjectSpec, cohort, run_study, session_summary, tables, write_study
 from tests.unit.test_study import TINY_OPTIONS
 
 PLANT_SOURCE = textwrap.dedent('''
@@ -127,6 +127,23 @@ def test_the_quick_cohort_runs_on_a_plant_written_here(plant_module: str) -> Non
         assert "ratio_tuned_to_empirical" in head[ref]
     # the dead zone of the plant, not the VirtualKnee's, sets rho_min
     assert study.results["H1"][0].rho.rho_min_us == pytest.approx(111.0, abs=3.0)
+
+
+@pytest.mark.slow
+def test_every_headline_key_is_filled_for_a_plant_written_here(plant_module: str,
+                                                               tmp_path: Path) -> None:
+    """Issue 25: study.json's headline keys, ceiling included, for a family never seen."""
+    options = replace(TINY_OPTIONS, ceiling=True, ceiling_runs=8, compare_current_only=False)
+    study = run_study([SubjectSpec("H1", "healthy", 2, 1), SubjectSpec("P1", "sci", 1, 8)],
+                      workers=1, options=options, plant=f"{plant_module}:make")
+    paths = write_study(study.results, tmp_path, {"title": "foreign plant"})
+    head = json.loads(paths["json"].read_text())["headline"]
+    for ref in ("sine", "step"):
+        for key in tables.HEADLINE_KEYS:
+            assert tables.headline_value(head[ref], key) is not None, (ref, key)
+        assert head[ref]["ratio_tuned_to_ceiling"] >= 1.0  # the tuned gains are in the pool
+        assert head[ref]["nc"]["runs"] == 3
+    assert "The yardstick" in paths["html"].read_text()
 
 
 @pytest.mark.slow

@@ -357,6 +357,11 @@ def test_quick_study_writes_tables_and_plots_and_tracks_at_least_as_often(
     for name in ("tables.md", "report.html", "subject-H1.html", "subject-P1.html"):
         assert (out / name).stat().st_size > 0
     assert "ratio" in printed
+    for ref, d in doc["headline"].items():  # issue 25's keys (no ceiling without --oracle)
+        for key in tables.HEADLINE_KEYS:
+            value = tables.headline_value(d, key)
+            assert (value is None) == (key == "ratio_tuned_to_ceiling"), (ref, key)
+        assert d["nc"]["runs"] == 3
 
 
 @pytest.mark.slow
