@@ -60,7 +60,7 @@ DEMO_IDENTIFICATION: IdentificationConfig = replace(
 about a second per session; the workers still train new models with ``NMES_TRAINING_CONFIG``."""
 
 DEMO_OPTIONS = SessionOptions(identification_config=DEMO_IDENTIFICATION,
-                              compare_current_only=False)
+                              compare_current_only=False, twins=False)
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,9 @@ Session k (0-based) of a virtual subject, on the knee's current day:
    :func:`run_order`: both references with the tuned gains and with the session's empirical
    set. Before each tuned run, the current-only model's gains run on an exact copy of the knee
    (same state, same noise draws): a paired counterfactual that leaves the real session as it
-   is.
+   is; so do the yardstick's twins (the session's empirical set and the baselines,
+   :data:`TWIN_SETS`) and, with ``ceiling``, the ceiling search (:mod:`nmes.study.yardstick`).
+   The order's lead also alternates across individuals (:func:`order_lead`).
 
 Every session is a plain function of its inputs and seeds: the same subject seed gives the
 same outcome, serially or in a worker process.
@@ -158,6 +160,9 @@ class SessionOptions:
         ``ceiling_runs`` plant runs in SPEC 5's whole box
         (:func:`nmes.study.yardstick.ceiling_search`).
     ceiling_runs : the ceiling's CMA-ES budget (plant runs; the study uses 300).
+    twins : run :data:`TWIN_SETS` on twins of the plant before each tuned run (the
+        yardstick's paired comparison and baselines; 8 plant runs a session). Off for callers
+        that want only the session (the web demo's seeding).
     plant_oracle : diagnostic (``nmes study --plant-iga``): also run the IGA
         (``first-session`` preset) with the plant itself as the model, on copies of the knee
         taken just before each tuned run, and run its best gains on such a copy. What the
@@ -181,6 +186,7 @@ class SessionOptions:
     plant_oracle: bool = False
     ceiling: bool = False
     ceiling_runs: int = CEILING_CMAES_RUNS
+    twins: bool = True
     closed_loop_segments: bool = True
     ensemble_members: int = ENSEMBLE_MEMBERS
     box: GainBox | None = None
@@ -645,7 +651,7 @@ def simulate_session(
             comparison.runs[ref] = ctx.controlled(
                 comparison.ensemble, ref, "current_only", comparison.gains[ref], order,
                 knee=twin, simulated_angle_deg=comparison.tuning[ref].best.angle_deg)
-        if gain_set == "tuned":  # the yardstick's twins: the real session is unchanged
+        if gain_set == "tuned" and opts.twins:  # the yardstick's: the session is unchanged
             twins[ref] = _twin_runs(ctx, ensemble, ref, order, emp,
                                     (past_observations or {}).get(ref, ()))
             if ceiling is not None:
