@@ -20,7 +20,8 @@ def register(sub: Any) -> None:
     p.add_argument("--quick", action="store_true",
                    help="H1 with two sessions and P1 only (a few minutes)")
     p.add_argument("--out", default="reports/study", help="output folder")
-    p.add_argument("--seed", type=int, default=0, help="study seed (which virtual cohort)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="study seed (which virtual cohort; default 0)")
     p.add_argument("--cohort", choices=("design", "evaluation"), default=None,
                    help="run and pool the study seeds of a fixed cohort instead of --seed: "
                         "design (0-1, where the method's choices are made) or evaluation "
@@ -84,6 +85,10 @@ def run(args: argparse.Namespace) -> int:
     if ceiling_runs < 1:
         print("nmes study: --ceiling-runs must be at least 1", file=sys.stderr)
         return 2
+    if args.cohort and args.seed is not None:
+        print("nmes study: give --seed or --cohort, not both", file=sys.stderr)
+        return 2
+    args.seed = 0 if args.seed is None else args.seed
     if args.seed < 0:
         print("nmes study: --seed must be >= 0", file=sys.stderr)
         return 2

@@ -251,6 +251,12 @@ def test_cli_refuses_an_unwritable_out_folder_before_simulating(
     assert "cannot write to --out" in err.err and "In-silico study" not in err.out
     assert main(["study", "--quick", "--workers", "0", "--out", str(tmp_path)]) == 2
     assert "--workers must be at least 1" in capsys.readouterr().err
+    assert main(["study", "--quick", "--seed", "3", "--cohort", "evaluation",
+                 "--out", str(tmp_path)]) == 2
+    assert "--seed or --cohort, not both" in capsys.readouterr().err
+    assert main(["study", "--quick", "--oracle", "--ceiling-runs", "0",
+                 "--out", str(tmp_path)]) == 2
+    assert "--ceiling-runs must be at least 1" in capsys.readouterr().err
 
 
 def test_mean_std_reproduces_the_papers_averages() -> None:
