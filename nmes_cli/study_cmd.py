@@ -209,7 +209,9 @@ def yardstick_line(d: dict[str, Any]) -> str:
             f"best empirical so far {ratio(b['best_empirical_so_far'], 'ratio_tuned_to_baseline')}"
             f", / incumbent {ratio(b['incumbent'], 'ratio_tuned_to_baseline')}, / population "
             f"set {ratio(b['population_set'], 'ratio_tuned_to_baseline')}; tuned / ceiling "
-            f"{_fmt(d.get('ratio_tuned_to_ceiling'))}; NC tuned {d['nc']['tuned']}, "
+            + ("- (no --oracle)" if d.get("ceiling") is None
+               else ratio(d["ceiling"], "ratio_tuned_to_ceiling"))
+            + f"; NC tuned {d['nc']['tuned']}, "
             f"empirical {d['nc']['empirical']} of {d['nc']['runs']}")
 
 
