@@ -251,6 +251,12 @@ def test_cli_refuses_an_unwritable_out_folder_before_simulating(
     assert "cannot write to --out" in err.err and "In-silico study" not in err.out
     assert main(["study", "--quick", "--workers", "0", "--out", str(tmp_path)]) == 2
     assert "--workers must be at least 1" in capsys.readouterr().err
+    assert main(["study", "--quick", "--seed", "3", "--cohort", "evaluation",
+                 "--out", str(tmp_path)]) == 2
+    assert "--seed or --cohort, not both" in capsys.readouterr().err
+    assert main(["study", "--quick", "--oracle", "--ceiling-runs", "0",
+                 "--out", str(tmp_path)]) == 2
+    assert "--ceiling-runs must be at least 1" in capsys.readouterr().err
 
 
 def test_mean_std_reproduces_the_papers_averages() -> None:
@@ -362,6 +368,11 @@ def test_quick_study_writes_tables_and_plots_and_tracks_at_least_as_often(
     for name in ("tables.md", "report.html", "subject-H1.html", "subject-P1.html"):
         assert (out / name).stat().st_size > 0
     assert "ratio" in printed
+    for ref, d in doc["headline"].items():  # issue 25's keys (no ceiling without --oracle)
+        for key in tables.HEADLINE_KEYS:
+            value = tables.headline_value(d, key)
+            assert (value is None) == (key == "ratio_tuned_to_ceiling"), (ref, key)
+        assert d["nc"]["runs"] == 3
 
 
 @pytest.mark.slow
