@@ -72,6 +72,9 @@ def test_a_safety_stop_is_explained_everywhere(stack: Stack) -> None:
         assert WORDS in page.inner_text("#last-run-stop")  # it survives the reload
 
         page.goto(f"{stack.url}/patients/{pid}/history")
+        # the page opens at the progress chart; the per-session detail is folded
+        for fold in page.locator("details.fold > summary").all():
+            fold.click()
         assert WORDS in page.inner_text("main")
         assert not page.js_errors, page.js_errors
         browser.close()
