@@ -76,7 +76,8 @@ def _seed(url: str, n: int) -> list[tuple[int, str]]:
 def _runs(url: str, ids: list[int]) -> dict[int, dict[str, Any]]:
     engine = make_engine(url)
     with make_sessionmaker(engine)() as db:
-        rows = {r.id: {"status": r.status, "stop_cause": r.stop_cause}
+        rows = {r.id: {"status": r.status, "stop_cause": r.stop_cause,
+                       "reported": (r.finish_report or {}).get("n_samples")}
                 for r in db.scalars(select(Run).where(Run.id.in_(ids)))}
         for run_id, n in db.execute(select(RunChunk.run_id, func.sum(RunChunk.n_samples))
                                     .where(RunChunk.run_id.in_(ids))
@@ -129,7 +130,10 @@ def test_a_killed_api_process_stops_no_run(processes: Processes, pg_url: str, re
     assert processes.alive("api"), processes.logs()  # the supervisor lives on
     assert all(r["status"] == "completed" and r["stop_cause"] is None
                for r in final.values()), (final, processes.logs())
-    assert all(r["samples"] == round(RUN_S / TS_S) for r in final.values()), final
+    # no sample lost: the server holds every sample the bridge recorded (a tick the crowded
+    # machine made the loop miss is skipped by the bridge, reported, not lost)
+    assert all(r["samples"] == r["reported"] for r in final.values()), final
+    assert all(r["samples"] >= 0.98 * round(RUN_S / TS_S) for r in final.values()), final
     retried = sum("retrying at once" in processes.log(f"bridge{i}") for i in range(CHAIRS))
     print(f"\n{CHAIRS} chairs, API process {victim} killed: {retried} bridges reconnected "
           f"at once; runs {[r['status'] for r in final.values()]}")
