@@ -232,14 +232,19 @@ def controlled_session(stack: Stack, *, code: str = "STOP1", condition: str = "s
     run = c.post(f"/api/v1/sessions/{sid}/runs",
                  json={"kind": "identification", "duration_s": 5, "seed": 1}).json()
     c.post(f"/api/v1/runs/{run['id']}/confirm").raise_for_status()
-    deadline = time.monotonic() + 60
-    while c.get(f"/api/v1/runs/{run['id']}").json()["status"] not in ("completed", "stopped"):
-        assert time.monotonic() < deadline, "the bridge did not finish the identification run"
-        time.sleep(0.3)
+    wait_run_finished(c, run["id"], timeout_s=60)
     c.post(f"/api/v1/sessions/{sid}/identification/complete").raise_for_status()
     c.post(f"/api/v1/sessions/{sid}/tuning/complete",
            json={"allow_without_tuned_gains": True}).raise_for_status()
     return p["id"], sid
+
+
+def wait_run_finished(client: httpx.Client, run_id: int, *, timeout_s: float) -> None:
+    """Poll a run (API) until the bridge has finished it; fail naming it after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while client.get(f"/api/v1/runs/{run_id}").json()["status"] not in ("completed", "stopped"):
+        assert time.monotonic() < deadline, f"the bridge did not finish run {run_id}"
+        time.sleep(0.3)
 
 
 SHOTS_ENV = "NMES_UI_SCREENSHOTS"

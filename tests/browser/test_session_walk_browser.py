@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import contextlib
 import re
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -33,6 +32,7 @@ from tests.browser.stack import (
     new_page,
     running_stack,
     wait_run_end,
+    wait_run_finished,
 )
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
@@ -78,10 +78,7 @@ def first_session_through_the_api(stack: Stack) -> int:
            ).raise_for_status()
     run = c.post(f"/api/v1/sessions/{sid}/runs", json={"kind": "identification"}).json()
     c.post(f"/api/v1/runs/{run['id']}/confirm").raise_for_status()
-    deadline = time.monotonic() + 180
-    while c.get(f"/api/v1/runs/{run['id']}").json()["status"] not in ("completed", "stopped"):
-        assert time.monotonic() < deadline, "the bridge did not finish the identification run"
-        time.sleep(0.5)
+    wait_run_finished(c, run["id"], timeout_s=180)
     c.post(f"/api/v1/sessions/{sid}/identification/complete").raise_for_status()
     c.post(f"/api/v1/sessions/{sid}/tuning/complete",
            json={"allow_without_tuned_gains": True}).raise_for_status()
